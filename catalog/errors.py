@@ -1,0 +1,27 @@
+"""Exceptions from the catalog.  The CLI turns each into one line and `exit_code`."""
+
+
+class CatalogError(Exception):
+    """Base for catalog problems caused by input or state, not by bugs."""
+
+    exit_code = 3
+
+
+class UnknownRevision(CatalogError):
+    """The database is at an Alembic revision this version of UMat-AL does not know."""
+
+
+class NotInitialised(CatalogError):
+    """The database has no UMat-AL schema yet: run `umat-al init`."""
+
+
+class CatalogConflict(CatalogError):
+    """A write would contradict what the catalog holds (e.g. same code, different content)."""
+
+
+class UnknownFamily(CatalogError):
+    """A family name that is not in the catalog."""
+
+
+class StoreCorrupt(CatalogError):
+    """A stored file is missing or its bytes do not match its sha256 name."""

@@ -1,0 +1,1 @@
+"""Jobs that read the catalog, call umat_al, and write back."""

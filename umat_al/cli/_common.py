@@ -1,0 +1,41 @@
+"""What every command shares: the --db/--store options and the error-to-exit-code mapping."""
+
+from __future__ import annotations
+
+import functools
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from catalog.errors import CatalogError
+from umat_al.errors import UmatError
+
+console = Console()
+err_console = Console(stderr=True)
+
+DbOption = Annotated[
+    Optional[str],
+    typer.Option("--db", envvar="UMAT_AL_DB",
+                 help="SQLAlchemy URL or SQLite file path [default: ./umat-al.db]"),
+]
+StoreOption = Annotated[
+    Optional[str],
+    typer.Option("--store", envvar="UMAT_AL_STORE",
+                 help="File store directory [default: beside the SQLite file, NAME.store/]"),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")]
+
+
+def user_errors(fn):
+    """Turn library errors into one red line on stderr and the error's exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (UmatError, CatalogError) as e:
+            err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            raise typer.Exit(e.exit_code) from None
+
+    return wrapper

@@ -1,0 +1,3 @@
+"""model_cmds"""
+
+from umat_al.cli import app  # noqa: F401

@@ -1,0 +1,3 @@
+"""round_cmds"""
+
+from umat_al.cli import app  # noqa: F401

@@ -1,0 +1,3 @@
+"""synth_cmds"""
+
+from umat_al.cli import app  # noqa: F401
