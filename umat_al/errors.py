@@ -33,3 +33,23 @@ class UnknownStrategy(UmatError):
 
 class ScannerError(UmatError):
     """USB scanner discovery failed in a way the user can fix (no backend, no permission)."""
+
+
+class UnwritableImage(UmatError):
+    """An image file could not be written (missing directory, no permission, disk full)."""
+
+
+class UnknownPreset(UmatError):
+    """A model preset name that is not defined in umat_al.model.presets.PRESETS."""
+
+
+class UnknownFamily(UmatError):
+    """A material family that is not one of the 14 (umat_al.synth.FAMILIES)."""
+
+
+class OutputNotEmpty(UmatError):
+    """An output folder already holds files this command did not write (nothing was overwritten)."""
+
+
+class RunConflict(UmatError):
+    """A training run directory holds a different run, or a run that needs --resume to continue."""

@@ -1,0 +1,502 @@
+"""Image files in and out: scans (RGB), map stacks, previews (OpenImageIO; OpenEXR for map EXRs).
+
+Arrays are channel first, float32: a scan's `rgb` is (3,H,W) LINEAR RGB in [0,1] whatever the file
+held.  Every write goes to a temp file in the target's directory, then `os.replace`.
+
+Colour rule (how the file's numbers become linear light):
+
+1. An explicit linear tag wins: OIIO reports a linear `oiio:ColorSpace` (PNG gAMA 1.0, EXR
+   attribute), or the file has the EXIF 2.3 Gamma tag = 1.0 (TIFF/JPEG, which have no linear tag
+   OIIO reads back; `write_scan(..., srgb=False)` writes it, with EXIF ColorSpace "uncalibrated").
+2. A file tagged sRGB (`oiio:ColorSpace`; TIFF/JPEG EXIF ColorSpace = 1, PNG sRGB chunk; every JPEG)
+   is decoded with the sRGB curve.  A PNG counts as tagged only if it has an sRGB, gAMA, iCCP or
+   cICP chunk (OIIO claims sRGB for every PNG, so the chunks are read here).
+3. Untagged: 8-bit -> sRGB curve; 16-bit, half and float -> linear as stored.
+Any other encoding (e.g. gamma 2.2) is refused with UnreadableImage rather than guessed.  ICC
+profiles are not interpreted: a 16-bit TIFF with only an ICC profile counts as untagged (linear).
+
+What each format gives back (what `write_scan` writes, and how `read_scan` reads it):
+
+| format  | bits (Scan.bit_depth)   | colour tags read            | PPI tags, unit as OIIO reports |
+| ------- | ----------------------- | --------------------------- | ------------------------------ |
+| TIFF    | 8, 16 (32 float read)   | EXIF ColorSpace / Gamma     | X/YResolution, "in" or "cm"    |
+| PNG     | 8, 16                   | sRGB / gAMA chunks          | pHYs, "inch" (stored per metre)|
+| JPEG    | 8                       | always sRGB unless Gamma=1  | JFIF density, "in" or "cm"     |
+| OpenEXR | 16 (half), 32 (float)   | oiio:ColorSpace attribute   | XResolution attribute, "in"    |
+
+PPI: "in"/"inch" as is, "cm" times 2.54; no unit, "none" or no XResolution -> None.  X is used.
+Channels: 1 (grayscale) and 2 are refused; RGBA drops alpha (colour as stored, not premultiplied);
+EXR scans need R, G, B channels.
+Float scans must be finite and in [0,1].  TIFF/JPEG Orientation tags are not applied.
+
+Map stacks (`read_maps`/`write_maps`): one EXR with channels normal.X/.Y/.Z, roughness.Y,
+specular.Y; or three files STEM_normal, STEM_roughness, STEM_specular (.png/.tif/.tiff, 16-bit,
+normals stored rgb = (n+1)/2, +Y up the image).  Colour tags of map files are ignored: they are data.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import OpenImageIO as oiio
+
+from umat_al.errors import BadMaps, ImageTooLarge, UmatError, UnreadableImage, UnwritableImage
+from umat_al.maps import CHANNELS, MAP_NAMES, MapStack
+
+DEFAULT_MAX_PIXELS: int = 32768 * 32768
+MAX_PIXELS_ENV = "UMAT_AL_MAX_PIXELS"
+
+_FORMATS = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".exr": "openexr"}
+_BITS = {"tiff": (8, 16), "png": (8, 16), "jpeg": (8,), "openexr": (16, 32)}
+_MAP_SUFFIXES = (".png", ".tif", ".tiff")
+_BITS_OF_TYPE = {"uint8": 8, "int8": 8, "uint16": 16, "int16": 16, "half": 16, "uint32": 32, "int32": 32,
+                 "float": 32, "double": 64}
+_PNG_COLOUR_CHUNKS = (b"sRGB", b"gAMA", b"iCCP", b"cICP")
+
+
+@dataclass(frozen=True, eq=False)
+class Scan:
+    """A flatbed scan: rgb (3,H,W) float32 linear in [0,1], and what the file said about itself."""
+
+    rgb: np.ndarray
+    ppi: float | None
+    bit_depth: int
+    color_space: str
+    channels: int
+    format: str
+    path: Path
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(H, W)."""
+        return tuple(self.rgb.shape[1:])
+
+
+# -- colour ---------------------------------------------------------------------------------------
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """The sRGB decoding curve (IEC 61966-2-1), elementwise, float32."""
+    x = np.asarray(x, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """The sRGB encoding curve, elementwise, float32 (inputs clipped to >= 0)."""
+    x = np.maximum(np.asarray(x, dtype=np.float32), 0.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+@lru_cache(maxsize=2)
+def _srgb_table(bits: int) -> np.ndarray:
+    """Linear value of every code of a `bits`-bit sRGB file."""
+    return srgb_to_linear(np.arange(1 << bits, dtype=np.float64) / ((1 << bits) - 1))
+
+
+@lru_cache(maxsize=1)
+def _colour_config() -> oiio.ColorConfig:
+    return oiio.ColorConfig()
+
+
+def _classify(name: str) -> str | None:
+    """'srgb', 'linear', or None for a colour space we do not decode."""
+    cfg = _colour_config()
+    if cfg.equivalent(name, "srgb_rec709_scene") or cfg.equivalent(name, "srgb_rec709_display"):
+        return "srgb"
+    if cfg.equivalent(name, "lin_rec709_scene") or name.lower() in ("linear", "scene_linear"):
+        return "linear"
+    return None
+
+
+def _png_colour_tagged(path: Path) -> bool:
+    """True if the PNG has a chunk that states its encoding (reads chunk headers up to IDAT)."""
+    with open(path, "rb") as f:
+        f.seek(8)
+        while len(head := f.read(8)) == 8:
+            length, kind = struct.unpack(">I4s", head)
+            if kind in _PNG_COLOUR_CHUNKS:
+                return True
+            if kind in (b"IDAT", b"IEND"):
+                return False
+            f.seek(length + 4, os.SEEK_CUR)
+    return False
+
+
+def _encoding(spec: oiio.ImageSpec, fmt: str, bits: int, path: Path) -> str:
+    if abs(spec.get_float_attribute("Exif:Gamma", 0.0) - 1.0) < 1e-3:
+        return "linear"
+    name = spec.get_string_attribute("oiio:ColorSpace", "")
+    if fmt == "png" and not _png_colour_tagged(path):
+        name = ""
+    if name:
+        kind = _classify(name)
+        if kind is None:
+            raise UnreadableImage(f"{path}: encoded in colour space {name!r}; UMat-AL reads sRGB or linear "
+                                  f"RGB (convert it, e.g. oiiotool {path.name} --colorconvert {name!r} "
+                                  f"lin_rec709_scene -o out.exr)")
+        return kind
+    return "srgb" if bits == 8 else "linear"
+
+
+def _ppi(spec: oiio.ImageSpec) -> float | None:
+    x = spec.get_float_attribute("XResolution", 0.0)
+    unit = spec.get_string_attribute("ResolutionUnit", "").lower()
+    if not np.isfinite(x) or x <= 0:
+        return None
+    if unit in ("in", "inch", "inches"):
+        return float(x)
+    if unit in ("cm", "centimeter", "centimeters"):
+        return float(x) * 2.54
+    return None
+
+
+# -- reading --------------------------------------------------------------------------------------
+
+def _pixel_limit(max_pixels: int | None) -> int:
+    if max_pixels is not None:
+        return int(max_pixels)
+    env = os.environ.get(MAX_PIXELS_ENV, "").strip()
+    if not env:
+        return DEFAULT_MAX_PIXELS
+    try:
+        return int(env)
+    except ValueError:
+        raise UmatError(f"{MAX_PIXELS_ENV}={env!r} is not a whole number of pixels") from None
+
+
+def _one_line(message: str) -> str:
+    """OIIO's errors, which can span lines, as one line for the CLI."""
+    return "; ".join(line.strip() for line in message.splitlines() if line.strip())
+
+
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise UnreadableImage(f"{path}: no such file")
+    if path.is_dir():
+        raise UnreadableImage(f"{path}: is a directory, expected an image file")
+    if path.stat().st_size == 0:
+        raise UnreadableImage(f"{path}: file is empty (0 bytes)")
+
+
+@contextmanager
+def _opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
+    """Open `path` with OIIO, refusing it from the header alone if it has more than `limit` pixels."""
+    _check_file(path)
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not multiplied by alpha
+    inp = oiio.ImageInput.open(str(path), config)
+    if inp is None:
+        raise UnreadableImage(f"{path}: not a readable image ({_one_line(oiio.geterror()) or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        if spec.width * spec.height > limit:
+            raise ImageTooLarge(f"{path}: {spec.width}x{spec.height} = {spec.width * spec.height} pixels is over "
+                                f"the limit of {limit} (raise it with {MAX_PIXELS_ENV} or max_pixels=)")
+        yield inp
+    finally:
+        inp.close()
+
+
+def _pixels(inp: oiio.ImageInput, path: Path, kind: str = "float") -> np.ndarray:
+    """All channels as (H,W,C): float32 (integer types scaled to [0,1]), or `kind` ("uint8"...)."""
+    spec = inp.spec()
+    px = inp.read_image(0, 0, 0, spec.nchannels, kind)
+    if px is None or inp.has_error:
+        why = _one_line(inp.geterror() or oiio.geterror()) or "no pixel data"
+        raise UnreadableImage(f"{path}: pixel data is truncated or corrupt ({why})")
+    return np.asarray(px).reshape(spec.height, spec.width, spec.nchannels)
+
+
+def _format(inp: oiio.ImageInput, path: Path) -> str:
+    fmt = inp.format_name()
+    if fmt not in _BITS:
+        raise UnreadableImage(f"{path}: {fmt} images are not supported; use TIFF, PNG, JPEG or OpenEXR")
+    return fmt
+
+
+def _rgb_channels(spec: oiio.ImageSpec, fmt: str, path: Path) -> list[int]:
+    n, names = spec.nchannels, list(spec.channelnames)
+    if n == 1:
+        raise UnreadableImage(f"{path}: 1 channel (grayscale), expected RGB (3); convert it to RGB")
+    if fmt == "openexr":
+        if not all(c in names for c in "RGB"):
+            hint = "; it looks like a map stack (read it as measurements)" if "normal.X" in names else ""
+            raise UnreadableImage(f"{path}: channels {', '.join(names)}; expected R, G, B{hint}")
+        return [names.index(c) for c in "RGB"]
+    if n not in (3, 4):
+        raise UnreadableImage(f"{path}: {n} channels, expected RGB (3) or RGBA (4)")
+    return [0, 1, 2]
+
+
+def _check_float_values(arr: np.ndarray, path: Path, what: str) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise UnreadableImage(f"{path}: {what} has {int(bad.sum())} NaN/Inf values")
+    lo, hi = float(arr.min()), float(arr.max())
+    if lo < 0.0 or hi > 1.0:
+        raise UnreadableImage(f"{path}: {what} values span [{lo:.4g}, {hi:.4g}], expected [0, 1]; "
+                              f"scale or clip it")
+
+
+def read_scan(path: str | os.PathLike, *, max_pixels: int | None = None) -> Scan:
+    """Read a TIFF/PNG/JPEG/EXR scan as linear RGB (see the module's colour rule)."""
+    path = Path(path)
+    with _opened(path, _pixel_limit(max_pixels)) as inp:
+        spec = inp.spec()
+        fmt = _format(inp, path)
+        chans = _rgb_channels(spec, fmt, path)
+        native = str(spec.format)
+        bits = _BITS_OF_TYPE.get(native, 32)
+        encoding = _encoding(spec, fmt, bits, path)
+        by_table = encoding == "srgb" and native in ("uint8", "uint16")  # 8/16-bit sRGB: a lookup, fast
+        if by_table:
+            rgb = _srgb_table(bits)[_pixels(inp, path, native)[..., chans].transpose(2, 0, 1)]
+        else:
+            rgb = np.ascontiguousarray(_pixels(inp, path)[..., chans].transpose(2, 0, 1), dtype=np.float32)
+    if native in ("half", "float", "double"):
+        _check_float_values(rgb, path, "scan")
+    if encoding == "srgb" and not by_table:
+        rgb = srgb_to_linear(rgb)
+    return Scan(rgb=rgb, ppi=_ppi(spec), bit_depth=bits, color_space=encoding, channels=spec.nchannels,
+                format=fmt, path=path)
+
+
+# -- writing --------------------------------------------------------------------------------------
+
+def _format_for(path: Path, allowed: tuple[str, ...] = tuple(_FORMATS)) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in allowed:
+        raise ValueError(f"{path}: unknown image extension {path.suffix!r}; use one of {', '.join(allowed)}")
+    return _FORMATS[suffix]
+
+
+def _check_array(arr: np.ndarray, channels: tuple[int, ...], what: str) -> np.ndarray:
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim != 3 or arr.shape[0] not in channels:
+        raise ValueError(f"{what} has shape {arr.shape}, expected ({' or '.join(map(str, channels))}, H, W)")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} has {int((~np.isfinite(arr)).sum())} NaN/Inf values")
+    lo, hi = float(arr.min()), float(arr.max())
+    if lo < 0.0 or hi > 1.0:
+        raise ValueError(f"{what} spans [{lo:.4g}, {hi:.4g}], expected [0, 1]")
+    return arr
+
+
+def _quantise(arr: np.ndarray, bits: int, fmt: str) -> np.ndarray:
+    """(C,H,W) float in [0,1] -> (H,W,C) in the file's pixel type."""
+    hwc = np.ascontiguousarray(arr.transpose(1, 2, 0))
+    if fmt == "openexr":
+        return hwc.astype(np.float16 if bits == 16 else np.float32)
+    top = (1 << bits) - 1
+    return np.round(hwc * top).astype(np.uint8 if bits == 8 else np.uint16)
+
+
+@lru_cache(maxsize=1)
+def _file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _atomic(path: Path, write: Callable[[str], None]) -> Path:
+    """Call write(temp_name) for a temp file beside `path`, then rename it over `path`."""
+    if not path.parent.is_dir():
+        raise UnwritableImage(f"{path}: directory {path.parent} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    except OSError as e:
+        raise UnwritableImage(f"{path}: cannot create a file in {path.parent} ({e.strerror})") from None
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, _file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -> Path:
+    def write(tmp: str) -> None:
+        out = oiio.ImageOutput.create(fmt)
+        if out is None or not out.open(tmp, spec) or not out.write_image(pixels) or not out.close():
+            why = (out.geterror() if out is not None else "") or oiio.geterror()
+            raise UnwritableImage(f"{path}: could not write {fmt} ({_one_line(why)})")
+
+    return _atomic(path, write)
+
+
+def _spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:
+    c, h, w = arr.shape
+    pixel = {(8, False): "uint8", (16, False): "uint16", (16, True): "half", (32, True): "float"}
+    return oiio.ImageSpec(w, h, c, pixel[bits, fmt == "openexr"])
+
+
+def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi: float | None = 1000.0,
+               srgb: bool = False) -> Path:
+    """Write a (3,H,W) linear RGB array in [0,1]; the extension picks the format (table above)."""
+    path = Path(path)
+    fmt = _format_for(path)
+    rgb = _check_array(rgb, (3,), "rgb")
+    if bits not in _BITS[fmt]:
+        raise ValueError(f"{path}: {fmt} holds {' or '.join(map(str, _BITS[fmt]))} bits per channel, "
+                         f"not {bits}; pass bits={_BITS[fmt][0]}")
+    spec = _spec(rgb, fmt, bits)
+    if srgb:
+        spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
+    else:
+        spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+        if fmt in ("tiff", "jpeg"):
+            spec.attribute("Exif:Gamma", 1.0)
+            spec.attribute("Exif:ColorSpace", 0xFFFF)
+    if ppi is not None:
+        if not ppi > 0:
+            raise ValueError(f"{path}: ppi must be positive, got {ppi}")
+        spec.attribute("XResolution", float(ppi))
+        spec.attribute("YResolution", float(ppi))
+        spec.attribute("ResolutionUnit", "in")
+    if fmt == "jpeg":
+        spec.attribute("Compression", "jpeg:95")
+    return _write_oiio(path, fmt, spec, _quantise(linear_to_srgb(rgb) if srgb else rgb, bits, fmt))
+
+
+def write_preview(path: str | os.PathLike, arr: np.ndarray, *, srgb: bool = True) -> Path:
+    """An 8-bit PNG of a (3,H,W) or (1,H,W) array in [0,1] (clipped; NaN -> 0); sRGB-encoded if srgb."""
+    path = Path(path)
+    _format_for(path, (".png",))
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim != 3 or arr.shape[0] not in (1, 3):
+        raise ValueError(f"preview array has shape {arr.shape}, expected (3, H, W) or (1, H, W)")
+    arr = np.clip(np.nan_to_num(arr, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    spec = _spec(arr, "png", 8)
+    if srgb:
+        arr = linear_to_srgb(arr)
+        spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
+    return _write_oiio(path, "png", spec, _quantise(arr, 8, "png"))
+
+
+# -- map stacks -----------------------------------------------------------------------------------
+
+def _stem_of(path: Path) -> str:
+    stem = path.stem
+    for name in MAP_NAMES:
+        if stem.endswith(f"_{name}"):
+            return stem[: -len(name) - 1]
+    return stem
+
+
+def _map_paths(path: Path) -> list[Path]:
+    """Where write_maps puts the per-map files for `path` (STEM.png or STEM_normal.png...)."""
+    stem = _stem_of(path)
+    return [path.with_name(f"{stem}_{name}{path.suffix}") for name in MAP_NAMES]
+
+
+def map_files(path: str | os.PathLike) -> list[Path]:
+    """The file(s) holding the stack at `path`: the EXR itself, or the three per-map siblings."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        return [path]
+    if suffix not in _MAP_SUFFIXES:
+        raise BadMaps(f"{path}: map stacks are .exr files or per-map .png/.tif/.tiff files, not {path.suffix!r}")
+    found = []
+    for want in _map_paths(path):
+        tries = [want] + [want.with_suffix(s) for s in _MAP_SUFFIXES if s != want.suffix.lower()]
+        hit = next((p for p in tries if p.is_file()), None)
+        if hit is None:
+            raise BadMaps(f"{path}: missing {want.name} beside it (looked for "
+                          f"{', '.join(p.name for p in tries)} in {path.parent})")
+        found.append(hit)
+    return found
+
+
+def _read_map_file(path: Path, channels: int, limit: int) -> np.ndarray:
+    """One per-map file as (channels,H,W) float32 in [0,1], colour tags ignored."""
+    with _opened(path, limit) as inp:
+        px = _pixels(inp, path)
+    n = px.shape[2]
+    if channels == 3:
+        if n not in (3, 4):
+            raise BadMaps(f"{path}: {n} channel(s), expected RGB-encoded normals (3)")
+        out = px[..., :3]
+    else:
+        gray = n == 1 or (n in (3, 4) and np.array_equal(px[..., 0], px[..., 1])
+                          and np.array_equal(px[..., 0], px[..., 2]))
+        if not gray:
+            raise BadMaps(f"{path}: {n} channels that differ, expected one gray channel")
+        out = px[..., :1]
+    return np.ascontiguousarray(out.transpose(2, 0, 1))
+
+
+def _read_maps_exr(path: Path, limit: int) -> MapStack:
+    with _opened(path, limit) as inp:
+        if inp.format_name() != "openexr":
+            raise UnreadableImage(f"{path}: is a {inp.format_name()} file, not OpenEXR")
+        names = list(inp.spec().channelnames)
+        missing = [c for c in CHANNELS if c not in names]
+        if missing:
+            raise BadMaps(f"{path}: missing channel(s) {', '.join(missing)} (has {', '.join(names)}); "
+                          f"a map EXR holds {', '.join(CHANNELS)}")
+        px = _pixels(inp, path)
+    return MapStack.from_array(np.stack([px[..., names.index(c)] for c in CHANNELS]))
+
+
+def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapStack:
+    """Read, validate and normalise a map stack (EXR, or any one of its per-map files)."""
+    path = Path(path)
+    limit = _pixel_limit(max_pixels)
+    if path.suffix.lower() == ".exr":
+        return _read_maps_exr(path, limit).validate(str(path)).normalised()
+    files = map_files(path)
+    normal, rough, spec = (_read_map_file(f, c, limit) for f, c in zip(files, (3, 1, 1)))
+    for f, arr in zip(files[1:], (rough, spec)):
+        if arr.shape[1:] != normal.shape[1:]:
+            raise BadMaps(f"{f}: is {arr.shape[2]}x{arr.shape[1]} but {files[0].name} is "
+                          f"{normal.shape[2]}x{normal.shape[1]}")
+    source = ", ".join(str(f) for f in files)
+    return MapStack(2.0 * normal - 1.0, rough, spec).validate(source).normalised()
+
+
+def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) -> list[Path]:
+    """Write a stack as one EXR (float32, or half) or three 16-bit per-map files; return the paths."""
+    import OpenEXR
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix != ".exr" and suffix not in _MAP_SUFFIXES:
+        raise ValueError(f"{path}: map stacks are written as .exr, .png, .tif or .tiff, not {path.suffix!r}")
+    stack.validate(str(path))
+    if suffix == ".exr":
+        arr = stack.to_array().astype(np.float16 if half else np.float32)
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+        def write(tmp: str) -> None:
+            channels = {name: np.ascontiguousarray(arr[i]) for i, name in enumerate(CHANNELS)}
+            try:
+                OpenEXR.File(dict(header), channels).write(tmp)
+            except (RuntimeError, ValueError, OSError) as e:
+                raise UnwritableImage(f"{path}: could not write OpenEXR ({e})") from None
+
+        return [_atomic(path, write)]
+    fmt = _FORMATS[suffix]
+    encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
+    written = []
+    for target, arr in zip(_map_paths(path), (encoded, stack.roughness, stack.specular)):
+        written.append(_write_oiio(target, fmt, _spec(arr, fmt, 16), _quantise(arr, 16, fmt)))
+    return written
+
+
+def check_same_size(scan: Scan, stack: MapStack, *, source: str) -> None:
+    """Raise BadMaps naming `source` unless the scan and its maps have the same (H, W)."""
+    if scan.size != stack.size:
+        (sh, sw), (mh, mw) = scan.size, stack.size
+        raise BadMaps(f"{source}: scan {scan.path.name} is {sw}x{sh} but its maps are {mw}x{mh}; "
+                      f"maps must be aligned to the scan pixel for pixel")
