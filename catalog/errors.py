@@ -25,3 +25,7 @@ class UnknownFamily(CatalogError):
 
 class StoreCorrupt(CatalogError):
     """A stored file is missing or its bytes do not match its sha256 name."""
+
+
+class CatalogUnavailable(CatalogError):
+    """The database cannot be opened or reached (bad path, permissions, server down)."""
