@@ -1,0 +1,328 @@
+"""Importing scans and measurements into the catalog: one batch, one transaction.
+
+A batch is validated whole before anything is written: every file is read and checked by
+`umat_al.io`, every manifest row and family is checked against the catalog.  If anything is
+rejected, nothing is written and `ImportRejected` carries the full list (file or row, reason),
+so a curator fixes everything in one go.  Otherwise all rows and files go in through one
+`Catalog.transaction`, and re-running the same import adds nothing.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+from sqlalchemy import func, select
+
+from catalog.db import Catalog
+from catalog.models import Campaign, Family, Material, Measurement, Selection
+from catalog.models import Scan as ScanRow
+from catalog.splits import assign_splits
+from catalog.store import sha256_file
+from umat_al import io
+from umat_al.errors import BadManifest, UmatError
+
+SCAN_SUFFIXES = {".tif", ".tiff", ".png", ".jpg", ".jpeg", ".exr"}
+MAP_SUFFIXES = {".exr", ".png", ".tif", ".tiff"}
+PER_MAP_TAGS = ("_normal", "_roughness", "_specular")
+
+Progress = Callable[[int], None]
+
+
+class ImportRejected(UmatError):
+    """Some files or rows of a batch are bad; nothing was imported."""
+
+    exit_code = 4
+
+    def __init__(self, kind: str, rejected: list[tuple[str, str]]):
+        self.rejected = rejected
+        # io errors already start with the file's name; do not say it twice
+        lines = "\n".join(f"  {why}" if why.startswith(where) else f"  {where}: {why}" for where, why in rejected)
+        super().__init__(f"{len(rejected)} of the {kind} rejected; nothing was imported "
+                         f"(the catalog and store are unchanged):\n{lines}")
+
+
+@dataclass
+class ImportSummary:
+    kind: str
+    added: list[str] = field(default_factory=list)
+    present: list[str] = field(default_factory=list)
+    marked_measured: list[str] = field(default_factory=list)
+    not_requested: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "added": len(self.added), "already_present": len(self.present),
+                "rejected": 0, "codes_added": self.added,
+                "selections_marked_measured": self.marked_measured,
+                "measured_without_request": self.not_requested}
+
+
+@dataclass(frozen=True)
+class _Item:
+    code: str
+    path: Path
+    where: str  # how the user names it in an error: the file, or "manifest.csv:7 (file)"
+    family: str | None = None
+
+
+# --- collecting items ------------------------------------------------------------------------
+
+def _inside(path: Path, root: Path) -> bool:
+    return path.resolve().is_relative_to(root.resolve())
+
+
+def _expand(paths: Sequence[Path], suffixes: set[str], rejected: list) -> list[Path]:
+    """Files given, and files found under directories given (symlinks must stay inside)."""
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            for f in sorted(p.rglob("*")):
+                if f.is_file() and f.suffix.lower() in suffixes:
+                    if _inside(f, p):
+                        out.append(f)
+                    else:
+                        rejected.append((str(f), f"links outside the import directory {p}"))
+        else:
+            out.append(p)  # missing/bad files are reported by the reader
+    return out
+
+
+def _stem_code(path: Path) -> str:
+    stem = path.stem
+    for tag in PER_MAP_TAGS:
+        if stem.endswith(tag):
+            return stem[: -len(tag)]
+    return stem
+
+
+def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]:
+    """Rows of a manifest CSV (code, family, scan, maps); paths relative to its folder."""
+    try:
+        with open(manifest, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+            header = set(rows[0].keys()) if rows else set()
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise BadManifest(f"{manifest}: cannot read the manifest ({e})") from None
+    need = {"code", column} | ({"family"} if column == "scan" else set())
+    if not rows or not need <= header:
+        raise BadManifest(f"{manifest}: expected a header with columns {sorted(need)}, found "
+                          f"{sorted(header) or 'no rows'}")
+    root = manifest.parent
+    items: list[_Item] = []
+    for line, row in enumerate(rows, start=2):
+        where = f"{manifest.name}:{line}"
+        code, rel = (row.get("code") or "").strip(), (row.get(column) or "").strip()
+        if not code or not rel:
+            rejected.append((where, f"empty 'code' or '{column}'"))
+            continue
+        path = root / rel
+        if not _inside(path, root):
+            rejected.append((where, f"path {rel!r} escapes the manifest's folder {root}"))
+            continue
+        family = (row.get("family") or "").strip() or None
+        items.append(_Item(code, path, f"{where} ({rel})", family))
+    return items
+
+
+def _check_duplicates(items: list[_Item], rejected: list) -> list[_Item]:
+    """One item per code; the same code with two different files is an error."""
+    seen: dict[str, _Item] = {}
+    for it in items:
+        prev = seen.get(it.code)
+        if prev is None:
+            seen[it.code] = it
+        elif prev.path.resolve() != it.path.resolve():
+            rejected.append((it.where, f"code {it.code!r} also given for {prev.where}"))
+    return list(seen.values())
+
+
+# --- scans -----------------------------------------------------------------------------------
+
+def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None = None,
+                 manifest: Path | None = None, device: str | None = None, actor: str = "cli",
+                 progress: Progress | None = None) -> ImportSummary:
+    """Import scans; with `family` the code is each file's stem, with `manifest` its rows."""
+    if (family is None) == (manifest is None):
+        raise UmatError("give either --family F (codes are the file names) or --manifest CSV")
+    rejected: list[tuple[str, str]] = []
+    if manifest is not None:
+        items = read_manifest(Path(manifest), column="scan", rejected=rejected)
+        if paths:
+            wanted = {p.resolve() for p in _expand([Path(p) for p in paths], SCAN_SUFFIXES, rejected)}
+            items = [it for it in items if it.path.resolve() in wanted]
+    else:
+        files = _expand([Path(p) for p in paths], SCAN_SUFFIXES, rejected)
+        items = [_Item(_stem_code(f), f, str(f), family) for f in files]
+    if not items and not rejected:
+        raise UmatError("no scan files found in " + ", ".join(map(str, paths or [manifest])))
+    items = _check_duplicates(items, rejected)
+
+    with cat.session() as s:
+        families = set(s.scalars(select(Family.name)))
+        existing = {code: (mid, fam) for code, mid, fam in
+                    s.execute(select(Material.code, Material.id, Family.name).join(Family))}
+        known = {(r.material_id, r.sha256) for r in s.execute(select(ScanRow.material_id, ScanRow.sha256))}
+        scanned = {mid for mid, _ in known}
+
+    checked: list[tuple[_Item, io.Scan, str]] = []
+    for it in items:
+        if it.family not in families:
+            rejected.append((it.where, f"unknown family {it.family!r} (known: {', '.join(sorted(families))}; "
+                                       f"add one with `umat-al family add`)"))
+            continue
+        mid, fam = existing.get(it.code, (None, None))
+        if fam is not None and fam != it.family:
+            rejected.append((it.where, f"material {it.code!r} is already in family {fam!r}"))
+            continue
+        try:
+            scan = io.read_scan(it.path)
+        except UmatError as e:
+            rejected.append((it.where, str(e)))
+            continue
+        finally:
+            if progress:
+                progress(1)
+        sha = sha256_file(it.path)
+        if mid in scanned and (mid, sha) not in known:
+            rejected.append((it.where, f"material {it.code!r} already has a different scan; "
+                                       f"a new scan of it needs a new code"))
+            continue
+        checked.append((it, scan, sha))
+    if rejected:
+        raise ImportRejected("scans", rejected)
+
+    summary = ImportSummary("scans")
+    with cat.transaction(actor=actor) as tx:
+        s = tx.session
+        fams = {f.name: f for f in s.scalars(select(Family))}
+        mats = {m.code: m for m in s.scalars(select(Material))}
+        new_materials = []
+        for it, scan, sha in checked:
+            mat = mats.get(it.code)
+            if mat is not None and (mat.id, sha) in known:
+                summary.present.append(it.code)
+                continue
+            if mat is None:
+                mat = Material(code=it.code, family=fams[it.family])
+                s.add(mat)
+                mats[it.code] = mat
+                new_materials.append(mat)
+            stored = tx.put_file(it.path)
+            assert stored == sha, f"{it.path} changed while importing"
+            h, w = scan.size
+            s.add(ScanRow(material=mat, sha256=sha, filename=it.path.name, width=w, height=h,
+                          channels=scan.channels, bit_depth=scan.bit_depth,
+                          color_space=scan.color_space, ppi=scan.ppi, device=device))
+            tx.event("import.scan", it.code, sha256=sha, file=str(it.path), device=device)
+            summary.added.append(it.code)
+        s.flush()
+        if new_materials:
+            assign_splits(s, new_materials)
+    return summary
+
+
+# --- measurements ----------------------------------------------------------------------------
+
+def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: Path | None = None,
+                        instrument: str | None = None, measured_at: datetime | None = None,
+                        actor: str = "cli", progress: Progress | None = None) -> ImportSummary:
+    """Import measured map stacks (EXR, or per-map 16-bit PNG/TIFF), matched to materials by code.
+
+    Requested selections of a measured material are marked measured in the same transaction.
+    """
+    rejected: list[tuple[str, str]] = []
+    if manifest is not None:
+        items = read_manifest(Path(manifest), column="maps", rejected=rejected)
+        if paths:
+            wanted = {p.resolve() for p in _expand([Path(p) for p in paths], MAP_SUFFIXES, rejected)}
+            items = [it for it in items if it.path.resolve() in wanted]
+    else:
+        files = _expand([Path(p) for p in paths], MAP_SUFFIXES, rejected)
+        # per-map files come in threes: keep one entry per stack
+        by_stack: dict[tuple[Path, str], Path] = {}
+        for f in files:
+            by_stack.setdefault((f.parent.resolve(), _stem_code(f) + f.suffix.lower()), f)
+        items = [_Item(_stem_code(f), f, str(f)) for f in by_stack.values()]
+    if not items and not rejected:
+        raise UmatError("no measurement files found in " + ", ".join(map(str, paths or [manifest])))
+    items = _check_duplicates(items, rejected)
+
+    with cat.session() as s:
+        mats = {m.code: (m.id, m.split) for m in s.scalars(select(Material))}
+        sizes = {mid: (w, h) for mid, w, h in s.execute(select(ScanRow.material_id, ScanRow.width, ScanRow.height))}
+        known = {(m.material_id, m.normals_sha256, m.roughness_sha256, m.specular_sha256): m.material_id
+                 for m in s.scalars(select(Measurement))}
+        measured = set(known.values())
+        campaigns = s.scalar(select(func.count(Campaign.id)))
+
+    checked = []
+    for it in items:
+        if it.code not in mats:
+            rejected.append((it.where, f"no material with code {it.code!r}; import its scan first"))
+            continue
+        mid = mats[it.code][0]
+        try:
+            stack = io.read_maps(it.path)
+            files = io.map_files(it.path)
+        except UmatError as e:
+            rejected.append((it.where, str(e)))
+            continue
+        finally:
+            if progress:
+                progress(1)
+        h, w = stack.size
+        if mid in sizes and sizes[mid] != (w, h):
+            sw, sh = sizes[mid]
+            rejected.append((it.where, f"maps are {w}x{h} but the scan of {it.code!r} is {sw}x{sh}"))
+            continue
+        hashes = _map_hashes(files)
+        key = (mid, *hashes)
+        if mid in measured and key not in known:
+            rejected.append((it.where, f"material {it.code!r} already has a different measurement"))
+            continue
+        checked.append((it, stack, files, hashes, key in known))
+    if rejected:
+        raise ImportRejected("measurements", rejected)
+
+    summary = ImportSummary("measurements")
+    when = measured_at or datetime.now(timezone.utc)
+    with cat.transaction(actor=actor) as tx:
+        s = tx.session
+        for it, stack, files, hashes, present in checked:
+            mid = mats[it.code][0]
+            if present:
+                summary.present.append(it.code)
+                continue
+            for f in files:
+                tx.put_file(f)
+            h, w = stack.size
+            s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
+                              specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
+                              instrument=instrument, measured_at=when))
+            tx.event("import.measurement", it.code, sha256=list(hashes), file=str(it.path),
+                     instrument=instrument)
+            summary.added.append(it.code)
+            requested = s.scalars(select(Selection).where(Selection.material_id == mid,
+                                                          Selection.status == "requested")).all()
+            for sel in requested:
+                sel.status = "measured"
+                sel.updated_at = when
+                tx.event("selection.measured", it.code, round_id=sel.round_id)
+            if requested:
+                summary.marked_measured.append(it.code)
+            elif campaigns and mats[it.code][1] == "pool":
+                summary.not_requested.append(it.code)
+    return summary
+
+
+def _map_hashes(files: Iterable[Path]) -> tuple[str, str, str]:
+    """(normals, roughness, specular) file hashes: one EXR holds all three."""
+    files = list(files)
+    if len(files) == 1:
+        sha = sha256_file(files[0])
+        return sha, sha, sha
+    by_tag = {tag: f for f in files for tag in PER_MAP_TAGS if f.stem.endswith(tag)}
+    return tuple(sha256_file(by_tag[t]) for t in PER_MAP_TAGS)  # type: ignore[return-value]

@@ -1,0 +1,126 @@
+"""Importing a synthetic library through the real CLI, and looking at it."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+from sqlalchemy import func, select
+from typer.testing import CliRunner
+
+from catalog.db import open_catalog
+from catalog.models import Event, Material, Measurement, Scan
+from umat_al.cli import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory):
+    from umat_al.synth import write_library
+
+    out = tmp_path_factory.mktemp("lib")
+    return write_library(out, n=28, size=64, seed=3)
+
+
+def cli(*args, db):
+    return runner.invoke(app, [*args, "--db", str(db)], catch_exceptions=False)
+
+
+def counts(db):
+    with open_catalog(str(db)).session() as s:
+        return {m.__name__: s.scalar(select(func.count()).select_from(m)) for m in (Material, Scan, Measurement, Event)}
+
+
+@pytest.fixture
+def db(tmp_path):
+    path = tmp_path / "lab.db"
+    assert cli("init", db=path).exit_code == 0
+    return path
+
+
+def test_import_scans_from_manifest_then_status(db, library):
+    r = cli("import", "scans", "--manifest", str(library), db=db)
+    assert r.exit_code == 0, r.output
+    assert "28 added, 0 already present, 0 rejected" in r.output
+    c = counts(db)
+    assert (c["Material"], c["Scan"], c["Measurement"]) == (28, 28, 0) and c["Event"] >= 28
+    r = cli("status", "--json", db=db)
+    rows = json.loads(r.output)
+    assert len(rows) == 14 and all(row["materials"] == 2 and row["labeled"] == 0 for row in rows)
+
+
+def test_reimport_is_a_no_op(db, library):
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    before = counts(db)
+    store = sorted(p.name for p in (db.parent / "lab.store").rglob("*") if p.is_file())
+    r = cli("import", "scans", "--manifest", str(library), db=db)
+    assert r.exit_code == 0 and "0 added, 28 already present" in r.output
+    assert counts(db) == before
+    assert sorted(p.name for p in (db.parent / "lab.store").rglob("*") if p.is_file()) == store
+
+
+def test_import_measurements_marks_labeled(db, library):
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    r = cli("import", "measurements", "--manifest", str(library), "--instrument", "goniometer-1", db=db)
+    assert r.exit_code == 0, r.output
+    assert "28 added" in r.output
+    r = cli("materials", "--unlabeled", "--json", db=db)
+    assert json.loads(r.output) == []
+    r = cli("materials", "--family", "satin", "--json", db=db)
+    rows = json.loads(r.output)
+    assert [row["family"] for row in rows] == ["satin", "satin"] and all(row["labeled"] for row in rows)
+    assert cli("import", "measurements", "--manifest", str(library), db=db).output.count("28 already present") == 1
+
+
+def test_import_scans_by_family_from_folder(db, library, tmp_path):
+    folder = tmp_path / "satins"
+    folder.mkdir()
+    rows = list(csv.DictReader(open(library)))
+    for row in rows[:3]:
+        (folder / f"{row['code']}.tif").write_bytes((library.parent / row["scan"]).read_bytes())
+    r = cli("import", "scans", str(folder), "--family", "satin", db=db)
+    assert r.exit_code == 0, r.output
+    r = cli("materials", "--family", "satin", "--json", db=db)
+    assert sorted(row["code"] for row in json.loads(r.output)) == sorted(row["code"] for row in rows[:3])
+
+
+def test_per_map_png_measurements(db, library, tmp_path):
+    from umat_al import io
+
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    row = next(csv.DictReader(open(library)))
+    stack = io.read_maps(library.parent / row["maps"])
+    written = io.write_maps(tmp_path / f"{row['code']}.png", stack)
+    assert len(written) == 3
+    r = cli("import", "measurements", *map(str, written), db=db)
+    assert r.exit_code == 0 and "1 added" in r.output, r.output
+    with open_catalog(str(db)).session() as s:
+        m = s.scalars(select(Measurement)).one()
+        assert len({m.normals_sha256, m.roughness_sha256, m.specular_sha256}) == 3
+
+
+def test_split_is_stable_across_imports(db, library):
+    rows = list(csv.DictReader(open(library)))
+    half = library.parent / "half.csv"
+    with open(half, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=rows[0].keys())
+        w.writeheader()
+        w.writerows(rows[:14])
+    assert cli("import", "scans", "--manifest", str(half), db=db).exit_code == 0
+    first = {r["code"]: r["split"] for r in json.loads(cli("materials", "--json", db=db).output)}
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    after = {r["code"]: r["split"] for r in json.loads(cli("materials", "--json", db=db).output)}
+    assert all(after[c] == s for c, s in first.items())
+
+
+def test_fsck_clean_then_detects_damage(db, library):
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    r = cli("fsck", db=db)
+    assert r.exit_code == 0 and "0 missing, 0 corrupt" in r.output
+    victim = next(p for p in (db.parent / "lab.store").rglob("*") if p.is_file())
+    victim.write_bytes(b"damaged")
+    r = cli("fsck", db=db)
+    assert r.exit_code == 1 and "1 corrupt" in r.output
+    assert victim.read_bytes() == b"damaged"  # fsck changes nothing
