@@ -1,0 +1,211 @@
+"""The generator, the discriminator, their blocks and presets."""
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from umat_al.errors import UmatError, UnknownPreset
+from umat_al.model import PRESETS, Generator, build_discriminator, build_generator, describe, parameter_count
+from umat_al.model.blocks import CBAM, LinearAttention, MobileViTBlock, pad_to_multiple
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on a shared 2-core machine, OpenMP spinning makes 2 threads ~30x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def tiny() -> Generator:
+    torch.manual_seed(0)
+    return build_generator("tiny").eval()
+
+
+def scans(b=2, h=70, w=90, seed=0):
+    return torch.rand(b, 3, h, w, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("size", [(70, 90), (64, 64), (33, 17), (3, 5)])
+def test_generator_keeps_any_input_size(tiny, size):
+    with torch.no_grad():
+        out = tiny(scans(2, *size))
+    assert out.shape == (2, 5, *size)
+
+
+def test_generator_outputs_are_valid_maps(tiny):
+    with torch.no_grad():
+        out = tiny(scans() * 4 - 2)  # out-of-range input still gives valid maps
+    normals, rest = out[:, :3], out[:, 3:]
+    assert torch.allclose(normals.norm(dim=1), torch.ones(()), atol=1e-5)
+    assert (normals[:, 2] >= 0).all()
+    assert (rest > 0).all() and (rest < 1).all()
+
+
+def test_trunk_then_heads_is_forward_in_eval(tiny):
+    x = scans()
+    with torch.no_grad():
+        feats = tiny.trunk(x)
+        assert len(feats) == 3 and all(f.shape[-2:] == x.shape[-2:] for f in feats)
+        assert torch.equal(tiny.heads(feats), tiny(x))
+
+
+def test_heads_sample_only_when_asked(tiny):
+    with torch.no_grad():
+        feats = tiny.trunk(scans())
+        tiny.train()  # module mode must not matter for heads()
+        assert torch.equal(tiny.heads(feats, sample=False), tiny.heads(feats, sample=False))
+        a, b = tiny.heads(feats, sample=True), tiny.heads(feats, sample=True)
+    assert not torch.equal(a, b)
+    assert torch.allclose(a[:, :3].norm(dim=1), torch.ones(()), atol=1e-5)  # samples are valid maps too
+
+
+def test_forward_uses_dropout_in_train_mode_only(tiny):
+    x = scans()
+    with torch.no_grad():
+        assert torch.equal(tiny.eval()(x), tiny(x))
+        assert not torch.equal(tiny.train()(x), tiny(x))
+
+
+def test_dropout_lives_only_in_the_heads(tiny, monkeypatch):
+    assert not [m for m in tiny.modules() if isinstance(m, nn.modules.dropout._DropoutNd)]
+    calls = []
+    real = F.dropout
+    monkeypatch.setattr(F, "dropout", lambda *a, **k: calls.append(k.get("training")) or real(*a, **k))
+    tiny.train()
+    x = scans()
+    with torch.no_grad():
+        feats = tiny.trunk(x)
+        assert calls == []
+        assert all(torch.equal(a, b) for a, b in zip(feats, tiny.trunk(x)))  # deterministic in train mode
+        tiny.heads(feats, sample=True)
+    assert calls and all(calls)
+
+
+def test_embed_is_a_pooled_bottleneck_vector(tiny):
+    with torch.no_grad():
+        e = tiny.embed(scans(3, 40, 48))
+    assert e.shape == (3, tiny.embed_dim) and torch.isfinite(e).all()
+
+
+def test_config_rebuilds_the_same_network(tiny):
+    clone = Generator(**json.loads(json.dumps(tiny.config))).eval()
+    clone.load_state_dict(tiny.state_dict())
+    x = scans()
+    with torch.no_grad():
+        assert torch.equal(clone(x), tiny(x))
+    assert clone.p_drop == tiny.p_drop == 0.2
+
+
+def test_every_generator_weight_gets_a_gradient(tiny):
+    tiny.train()
+    tiny(scans(1, 32, 32)).square().mean().backward()
+    missing = [n for n, p in tiny.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+
+
+@pytest.mark.parametrize("shape", [(2, 1, 64, 64), (2, 3, 64), (3, 64, 64)])
+def test_generator_rejects_bad_shapes(tiny, shape):
+    with pytest.raises(ValueError, match="expects scans"):
+        tiny(torch.rand(shape))
+
+
+@pytest.mark.parametrize("size", [(70, 90), (64, 64)])
+def test_discriminator_shapes(size):
+    disc = build_discriminator("tiny")
+    scan, maps = torch.rand(2, 3, *size), torch.rand(2, 5, *size, requires_grad=True)
+    enc, dec = disc(scan, maps)
+    assert enc.shape == (2,) and dec.shape == (2, 1, *size)
+    (enc.sum() + dec.sum()).backward()
+    assert maps.grad.abs().sum() > 0
+
+
+def test_discriminator_rejects_mismatched_inputs():
+    with pytest.raises(ValueError, match="UNetDiscriminator expects"):
+        build_discriminator("tiny")(torch.rand(1, 3, 32, 32), torch.rand(1, 5, 32, 30))
+
+
+def test_linear_attention_is_global_and_size_free():
+    torch.manual_seed(0)
+    attn = LinearAttention(8, heads=2, dim_head=4, tokens=4, groups=4)
+    for size in [(1, 1), (13, 29), (64, 64)]:
+        assert attn(torch.rand(1, 8, *size)).shape == (1, 8, *size)
+    x = torch.rand(1, 8, 32, 32)
+    y = x.clone()
+    y[..., 0, 0] += 5.0
+    assert not torch.allclose(attn(x)[..., -1, -1], attn(y)[..., -1, -1])  # a far pixel sees the change
+
+
+def test_mobilevit_and_cbam_keep_shapes():
+    torch.manual_seed(0)
+    assert MobileViTBlock(16, inner_dim=24, depth=1, patch=2, heads=2, dim_head=8)(torch.rand(2, 16, 6, 10)).shape \
+        == (2, 16, 6, 10)
+    assert CBAM(16)(torch.rand(2, 16, 7, 9)).shape == (2, 16, 7, 9)
+
+
+@pytest.mark.parametrize("size", [(70, 90), (2, 3)])
+def test_pad_to_multiple_pads_and_crops_back(size):
+    x = torch.rand(1, 2, *size)
+    y = pad_to_multiple(x, 16)
+    assert y.shape[-2] % 16 == 0 and y.shape[-1] % 16 == 0
+    assert torch.equal(y[..., : size[0], : size[1]], x)
+
+
+@pytest.mark.parametrize("preset, low, high", [("tiny", 10_000, 500_000), ("small", 4.5e6, 5.5e6),
+                                               ("paper", 5.5e6, 5.8e6)])
+def test_preset_sizes(preset, low, high):
+    g = build_generator(preset)
+    assert low <= parameter_count(g) <= high
+    assert "MB" in describe(g) and f"{parameter_count(g):,}" in describe(g)
+    assert parameter_count(build_discriminator(preset)) > 0
+
+
+def test_paper_preset_matches_the_papers_22_6_mb():
+    size_mb = parameter_count(build_generator("paper")) * 4 / 1e6
+    assert abs(size_mb - 22.6) / 22.6 < 0.02
+
+
+def test_preset_overrides_apply():
+    g = build_generator("tiny", p_drop=0.1, head_hidden=8)
+    assert g.p_drop == 0.1 and g.config["head_hidden"] == 8
+
+
+@pytest.mark.parametrize("build", [build_generator, build_discriminator])
+def test_unknown_preset_lists_the_known_ones(build):
+    with pytest.raises(UnknownPreset) as info:
+        build("huge")
+    assert isinstance(info.value, UmatError)
+    assert "huge" in str(info.value) and all(name in str(info.value) for name in PRESETS)
+
+
+@pytest.mark.slow
+def test_tiny_generator_overfits_one_material():
+    torch.manual_seed(0)
+    h, w = 64, 64
+    rows, cols = torch.meshgrid(torch.arange(h).float(), torch.arange(w).float(), indexing="ij")
+    height = 0.6 * torch.sin(cols * 0.5) * torch.cos(rows * 0.3)
+    d_row, d_col = torch.gradient(height)
+    n = torch.stack([-d_col, d_row, torch.ones_like(height)])
+    target = torch.cat([n / n.norm(dim=0), (0.5 + 0.3 * torch.sin(cols * 0.5))[None],
+                        (0.3 + 0.2 * (height > 0).float())[None]])[None]
+    scan = (0.4 + 0.5 * height.sigmoid()).expand(1, 3, h, w).contiguous()
+    model = build_generator("tiny")
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def l1() -> float:
+        model.eval()
+        with torch.no_grad():
+            return float((model(scan) - target).abs().mean())
+
+    start = l1()
+    model.train()
+    for _ in range(120):
+        opt.zero_grad()
+        (model(scan) - target).abs().mean().backward()
+        opt.step()
+    assert l1() < start / 10

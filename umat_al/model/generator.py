@@ -1,0 +1,168 @@
+"""The generator G(X) -> M: one shared encoder, one decoder and one MLP head per map.
+
+    scan X (B,3,H,W) ─ Encoder ─┬─ Decoder_normals   ─ Head ─ normalise ─┐
+      (linear RGB, [0,1])       ├─ Decoder_roughness ─ Head ─ sigmoid   ─┼─ (B,5,H,W)
+                                └─ Decoder_specular  ─ Head ─ sigmoid   ─┘   (n_x,n_y,n_z,rough,spec)
+
+`trunk` runs the encoder and the three decoders (deterministic: no dropout anywhere in it);
+`heads` applies the three pixel-wise MLPs, whose hidden layers have dropout p = `p_drop`,
+active iff `sample=True`.  MC Dropout (umat_al.uncertainty) runs `trunk` once and `heads`
+N times.  `forward(x) = heads(trunk(x), sample=self.training)`: in train mode it is ordinary
+dropout training, in eval mode it is the deterministic prediction.
+
+Normals leave as (x, y, softplus(z)) / |·|: unit length and z > 0 by construction, smooth
+everywhere (an abs() would have a kink at z = 0, a clamp would have no gradient below it).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from umat_al.model.blocks import LinearAttention, MobileViTBlock, ResBlock, pad_to_multiple
+
+#: The generator's maps, in output channel order, with their channel counts.
+MAPS = (("normals", 3), ("roughness", 1), ("specular", 1))
+
+
+class Encoder(nn.Module):
+    """(B,3,H,W) -> skips [(B,widths[i],H/2^i,W/2^i) for i < L] and bottleneck (B,widths[L],H/2^L,W/2^L).
+
+    Each level: `blocks` ResBlocks, a LinearAttention (its output is the skip), a stride-2 conv.
+    The bottleneck: ResBlock, MobileViTBlock, ResBlock.  L = len(widths) - 1.
+    """
+
+    def __init__(self, *, in_channels: int, widths: tuple[int, ...], blocks: int, groups: int,
+                 attn_heads: int, attn_dim_head: int, attn_tokens: int, vit: dict[str, int]):
+        super().__init__()
+        self.stem = nn.Conv2d(in_channels, widths[0], 3, padding=1)
+        self.levels = nn.ModuleList(
+            nn.Sequential(*[ResBlock(w, groups=groups) for _ in range(blocks)],
+                          LinearAttention(w, heads=attn_heads, dim_head=attn_dim_head, tokens=attn_tokens,
+                                          groups=groups))
+            for w in widths[:-1]
+        )
+        self.downs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(widths, widths[1:]))
+        w = widths[-1]
+        self.bottleneck = nn.Sequential(ResBlock(w, groups=groups), MobileViTBlock(w, groups=groups, **vit),
+                                        ResBlock(w, groups=groups))
+
+    def forward(self, x: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        h = self.stem(x)
+        skips = []
+        for level, down in zip(self.levels, self.downs):
+            h = level(h)
+            skips.append(h)
+            h = down(h)
+        return skips, self.bottleneck(h)
+
+
+class Decoder(nn.Module):
+    """Bottleneck + skips -> (B,widths[0],H,W): per level a transposed-conv ×2 upsampling, the skip
+    concatenated, `blocks` ResBlocks."""
+
+    def __init__(self, *, widths: tuple[int, ...], blocks: int, groups: int):
+        super().__init__()
+        pairs = list(zip(widths, widths[1:]))[::-1]  # (w_i, w_{i+1}), deepest first
+        self.ups = nn.ModuleList(nn.ConvTranspose2d(b, a, 2, stride=2) for a, b in pairs)
+        self.levels = nn.ModuleList(
+            nn.Sequential(ResBlock(2 * a, a, groups=groups), *[ResBlock(a, groups=groups) for _ in range(blocks - 1)])
+            for a, _ in pairs
+        )
+
+    def forward(self, skips: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
+        for up, level, skip in zip(self.ups, self.levels, reversed(skips)):
+            h = level(torch.cat([up(h), skip], dim=1))
+        return h
+
+
+class Head(nn.Module):
+    """Pixel-wise MLP (1×1 convs): (B,C,H,W) -> (B,out,H,W) raw values.
+
+    Dropout with probability `p_drop` after every hidden layer, applied iff `sample` (through
+    F.dropout, so module.train()/eval() does not change it).
+    """
+
+    def __init__(self, dim: int, out: int, *, hidden: int = 64, layers: int = 2, p_drop: float = 0.2):
+        super().__init__()
+        widths = [dim] + [hidden] * layers
+        self.hidden = nn.ModuleList(nn.Conv2d(a, b, 1) for a, b in zip(widths, widths[1:]))
+        self.to_out = nn.Conv2d(widths[-1], out, 1)
+        self.p_drop = p_drop
+
+    def forward(self, h: torch.Tensor, *, sample: bool = False) -> torch.Tensor:
+        for layer in self.hidden:
+            h = F.dropout(F.silu(layer(h)), self.p_drop, training=sample)
+        return self.to_out(h)
+
+
+def to_normals(raw: torch.Tensor) -> torch.Tensor:
+    """(B,3,H,W) raw -> unit normals with z > 0: (x, y, softplus(z)) / |·|."""
+    n = torch.cat([raw[:, :2], F.softplus(raw[:, 2:3])], dim=1)
+    return n / n.norm(dim=1, keepdim=True).clamp_min(1e-6)
+
+
+class Generator(nn.Module):
+    """Residual U-Net with linear self-attention, a MobileViT bottleneck and one decoder + MLP per map.
+
+    Input: linear RGB scans (B,3,H,W) in [0,1], any H, W (padded by reflection to a multiple of
+    `multiple` and cropped back).  Output: (B,5,H,W) in umat_al.maps.CHANNELS order.
+    `config` holds the keyword arguments that rebuild the same architecture: Generator(**g.config).
+    """
+
+    def __init__(self, *, in_channels: int = 3, widths: tuple[int, ...] = (16, 32, 64, 128), blocks: int = 1,
+                 groups: int = 8, attn_heads: int = 2, attn_dim_head: int = 16, attn_tokens: int = 8,
+                 vit_dim: int = 64, vit_depth: int = 2, vit_heads: int = 2, vit_dim_head: int = 32,
+                 vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2):
+        super().__init__()
+        widths = tuple(int(w) for w in widths)
+        if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0:
+            raise ValueError(f"Generator: need >= 2 widths, blocks >= 1, 0 <= p_drop < 1; got widths={widths}, "
+                             f"blocks={blocks}, p_drop={p_drop}")
+        self.config: dict[str, Any] = dict(
+            in_channels=in_channels, widths=list(widths), blocks=blocks, groups=groups, attn_heads=attn_heads,
+            attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit_dim=vit_dim, vit_depth=vit_depth,
+            vit_heads=vit_heads, vit_dim_head=vit_dim_head, vit_patch=vit_patch, head_hidden=head_hidden,
+            head_layers=head_layers, p_drop=p_drop)
+        self.p_drop = p_drop
+        self.in_channels = in_channels
+        self.multiple = 2 ** (len(widths) - 1) * vit_patch
+        vit = dict(inner_dim=vit_dim, depth=vit_depth, patch=vit_patch, heads=vit_heads, dim_head=vit_dim_head)
+        self.encoder = Encoder(in_channels=in_channels, widths=widths, blocks=blocks, groups=groups,
+                               attn_heads=attn_heads, attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit=vit)
+        self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups) for _ in MAPS)
+        self.mlps = nn.ModuleList(Head(widths[0], ch, hidden=head_hidden, layers=head_layers, p_drop=p_drop)
+                                    for _, ch in MAPS)
+
+    @property
+    def embed_dim(self) -> int:
+        return self.config["widths"][-1]
+
+    def _check(self, x: torch.Tensor) -> None:
+        if x.ndim != 4 or x.shape[1] != self.in_channels:
+            raise ValueError(f"Generator expects scans of shape (B,{self.in_channels},H,W), got {tuple(x.shape)}")
+
+    def trunk(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Scan (B,3,H,W) -> deterministic features [normals, roughness, specular], each (B,widths[0],H,W)."""
+        self._check(x)
+        height, width = x.shape[-2:]
+        skips, h = self.encoder(pad_to_multiple(x, self.multiple))
+        return [decoder(skips, h)[..., :height, :width] for decoder in self.decoders]
+
+    def heads(self, feats: list[torch.Tensor], *, sample: bool = False) -> torch.Tensor:
+        """Trunk features -> maps (B,5,H,W); dropout in the MLPs iff `sample`."""
+        normals, rough, spec = (head(f, sample=sample) for head, f in zip(self.mlps, feats))
+        return torch.cat([to_normals(normals), torch.sigmoid(rough), torch.sigmoid(spec)], dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Maps (B,5,H,W); dropout active in train mode (regular dropout training), off in eval mode."""
+        return self.heads(self.trunk(x), sample=self.training)
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """Global-average-pooled bottleneck features (B, widths[-1]): the material's embedding."""
+        self._check(x)
+        _, h = self.encoder(pad_to_multiple(x, self.multiple))
+        return h.mean(dim=(-2, -1))
