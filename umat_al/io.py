@@ -341,8 +341,12 @@ def _spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:
 
 
 def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi: float | None = 1000.0,
-               srgb: bool = False) -> Path:
-    """Write a (3,H,W) linear RGB array in [0,1]; the extension picks the format (table above)."""
+               srgb: bool = False, datetime: str | None = None) -> Path:
+    """Write a (3,H,W) linear RGB array in [0,1]; the extension picks the format (table above).
+
+    `datetime` ("YYYY:MM:DD HH:MM:SS") is the file's DateTime tag; OIIO stamps the current time
+    when it is None, so pass a fixed one where identical inputs must give identical bytes.
+    """
     path = Path(path)
     fmt = _format_for(path)
     rgb = _check_array(rgb, (3,), "rgb")
@@ -363,6 +367,8 @@ def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi:
         spec.attribute("XResolution", float(ppi))
         spec.attribute("YResolution", float(ppi))
         spec.attribute("ResolutionUnit", "in")
+    if datetime is not None:
+        spec.attribute("DateTime", datetime)
     if fmt == "jpeg":
         spec.attribute("Compression", "jpeg:95")
     return _write_oiio(path, fmt, spec, _quantise(linear_to_srgb(rgb) if srgb else rgb, bits, fmt))
