@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
-import pytest
+import os
 
-from catalog.db import Catalog, init_catalog
+# The suite runs as two pytest-xdist workers on two cores: one torch thread each (also for the
+# CLI subprocesses the tests start).  Oversubscribed small convolutions are ~30x slower.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+
+from catalog.db import Catalog, init_catalog  # noqa: E402
 
 
 @pytest.fixture
