@@ -1,3 +1,143 @@
-"""model_cmds"""
+"""`umat-al train`, `umat-al predict`, `umat-al evaluate`: the model's three commands."""
 
-from umat_al.cli import app  # noqa: F401
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from umat_al.cli import app
+from umat_al.cli._common import JsonOption, console, err_console, user_errors
+
+ModelOption = Annotated[Path, typer.Option("--model", help="Training run directory (umat-al train --out).")]
+
+
+@app.command()
+@user_errors
+def train(data_dir: Annotated[Path, typer.Argument(help="Library folder with manifest.csv.")],
+          out: Annotated[Path, typer.Option("--out", help="Run directory to create (or continue with --resume).")],
+          preset: Annotated[str, typer.Option(help="Model size: tiny, small or paper.")] = "small",
+          steps: Annotated[int, typer.Option(min=1, help="Training steps (batches).")] = 2000,
+          batch: Annotated[int, typer.Option(min=1, help="Patches per step.")] = 8,
+          patch: Annotated[int, typer.Option(min=8, help="Side of the square training patches, px.")] = 128,
+          seed: Annotated[int, typer.Option(help="Seeds weights, data order, augmentation and the split.")] = 0,
+          resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last "
+                                                                "checkpoint.")] = False,
+          baseline: Annotated[bool, typer.Option("--baseline", help="L1 loss only: no discriminator, style, "
+                                                                    "frequency loss or augmentation.")] = False,
+          holdout: Annotated[float, typer.Option(min=0.0, max=0.9, help="Share of each family held out "
+                                                                        "for validation/evaluation.")] = 0.1,
+          val_every: Annotated[int, typer.Option(min=1, help="Validate every N steps.")] = 500,
+          ckpt_every: Annotated[int, typer.Option(min=1, help="Checkpoint every N steps.")] = 500,
+          json_out: JsonOption = False) -> None:
+    """Train a generator on a library's pool, holding out ~10% of each family (by code hash).
+
+    Example: umat-al train library --out runs/small --preset small --steps 2000
+    """
+    from umat_al.data import holdout_split, read_library
+    from umat_al.train import TrainConfig
+    from umat_al.train import train as run_training
+
+    pairs = read_library(data_dir)
+    train_pairs, held = holdout_split(pairs, fraction=holdout, seed=seed)
+    config = TrainConfig(preset=preset, steps=steps, batch=batch, patch=patch, seed=seed, baseline=baseline,
+                         val_every=val_every, ckpt_every=ckpt_every)
+    split = {"library": str(Path(data_dir).resolve()), "fraction": holdout, "seed": seed,
+             "rule": "per family, the round(fraction*n) codes with the smallest sha256(f'{seed}:{code}')"}
+    result = run_training(train_pairs, out, config, val_pairs=held, resume=resume, progress=not json_out,
+                          split=split)
+    summary = {"run": str(out), "step": result.step, "train_materials": len(train_pairs),
+               "held_out": len(held), "seconds": round(result.seconds, 2),
+               "last": result.history[-1] if result.history else {},
+               "val": result.val_history[-1] if result.val_history else {}}
+    if json_out:
+        console.print_json(json.dumps(summary))
+        return
+    console.print(f"trained {out} to step {result.step} on {len(train_pairs)} materials "
+                  f"({len(held)} held out) in {result.seconds:.1f} s")
+    if summary["val"]:
+        console.print("validation: " + ", ".join(f"{k} {v:.4g}" for k, v in summary["val"].items() if k != "step"))
+
+
+@app.command()
+@user_errors
+def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, PNG, JPEG, EXR).")],
+            model: ModelOption,
+            out: Annotated[Path, typer.Option("--out", help="Folder for the results, one sub-folder per scan.")],
+            samples: Annotated[int, typer.Option(min=0, help="MC-Dropout samples for σ (0: maps only).")] = 20,
+            tile: Annotated[int, typer.Option(min=16, help="Tile side, px (memory grows with it).")] = 512,
+            overlap: Annotated[int, typer.Option(min=0, help="Tile overlap, px.")] = 64,
+            json_out: JsonOption = False) -> None:
+    """Predict maps, σ maps, σ_BRDF and three re-renders for each scan.
+
+    Example: umat-al predict scans/*.tif --model runs/small --out predictions --samples 20
+    """
+    from umat_al.checkpoint import load_generator
+    from umat_al.errors import UmatError
+    from umat_al.infer import save_prediction
+
+    stems = [p.stem for p in scans]
+    repeated = sorted({s for s in stems if stems.count(s) > 1})
+    if repeated:
+        raise UmatError(f"scans with the same file name would share an output folder: {repeated}")
+    missing = [str(p) for p in scans if not p.is_file()]
+    if missing:
+        raise UmatError(f"no such scan file: {', '.join(missing)}")
+    generator = load_generator(model)
+    results = []
+    for path in scans:
+        result = save_prediction(generator, path, out / path.stem, samples=samples, tile=tile, overlap=overlap)
+        results.append(result)
+        if not json_out:
+            sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""
+            err_console.print(f"{path.name}: {out / path.stem}{sigma} ({result['timings']['total_s']:.1f} s)")
+    if json_out:
+        console.print_json(json.dumps(results))
+
+
+@app.command()
+@user_errors
+def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with manifest.csv.")],
+             model: ModelOption,
+             codes_file: Annotated[Optional[Path], typer.Option(
+                 "--codes-file", help="Evaluate these codes (one per line) instead of the run's held-out "
+                                      "codes; none may have been trained on.")] = None,
+             samples: Annotated[int, typer.Option(min=2, help="MC-Dropout samples for σ_BRDF.")] = 20,
+             tile: Annotated[int, typer.Option(min=16, help="Tile side, px.")] = 512,
+             json_out: JsonOption = False) -> None:
+    """Table-2 metrics, artifact rate and Pearson(σ_BRDF, L_BRDF) on held-out materials.
+
+    Example: umat-al evaluate library --model runs/small --json
+    """
+    from umat_al.checkpoint import load_generator
+    from umat_al.data import read_library
+    from umat_al.infer import evaluate_pairs, held_out_pairs
+
+    generator = load_generator(model)
+    pairs = held_out_pairs(read_library(data_dir), model, codes_file=codes_file)
+    def show(done: int, total: int, row: dict) -> None:
+        err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}, "
+                          f"σ_BRDF {row['sigma_brdf']:.3f}", highlight=False)
+
+    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, progress=None if json_out else show)
+    report["model"] = generator.checkpoint
+    if json_out:
+        console.print_json(json.dumps(report))
+        return
+    _print_report(report)
+
+
+def _print_report(report: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"{report['n']} held-out materials, model step {report['model']['step']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in report["metrics"].items():
+        table.add_row(key, f"{value:.4f}")
+    table.add_row("artifact rate", f"{report['artifact_rate']:.3f}")
+    rho = report["pearson_sigma_lbrdf"]
+    table.add_row("Pearson(σ_BRDF, L_BRDF)", "n/a" if rho is None else f"{rho:.3f}")
+    console.print(table)

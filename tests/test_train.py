@@ -1,0 +1,238 @@
+"""Training: data and split, loss falling, resume == straight run, checkpoints that fail loudly."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from umat_al import checkpoint
+from umat_al.data import PairDataset, holdout_split, pairs_from_paths, read_library
+from umat_al.errors import BadCheckpoint, BadManifest, RunConflict
+from umat_al.train import TrainConfig, train
+
+FAST = dict(preset="tiny", batch=2, patch=32, log_every=2, ckpt_every=4, val_every=100)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """The test machine's cores are shared: one thread avoids oversubscription stalls."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def library(tmp_path_factory) -> Path:
+    from umat_al.synth import write_library
+
+    return write_library(tmp_path_factory.mktemp("lib") / "lib", n=14, size=64, seed=0).parent
+
+
+@pytest.fixture(scope="session")
+def pairs(library):
+    return read_library(library)
+
+
+def weights(run: Path, name: str = checkpoint.GENERATOR_FILE) -> dict[str, torch.Tensor]:
+    return load_file(str(checkpoint.require(run).path / name))
+
+
+def test_read_library_lists_every_material(library, pairs):
+    assert len(pairs) == 14 and len({p.family for p in pairs}) == 14
+    assert all(p.scan.is_file() and p.maps.is_file() for p in pairs)
+
+
+def test_bad_manifest_is_named(tmp_path):
+    (tmp_path / "manifest.csv").write_text("code,scan\nx,a.tif\n")
+    with pytest.raises(BadManifest, match="manifest.csv.*lacks"):
+        read_library(tmp_path)
+    with pytest.raises(BadManifest, match="no such file"):
+        read_library(tmp_path / "nowhere")
+
+
+def test_holdout_is_per_family_and_by_code_not_order(pairs):
+    train_a, held_a = holdout_split(pairs, fraction=0.5, seed=3)
+    _, held_b = holdout_split(list(reversed(pairs)), fraction=0.5, seed=3)
+    assert {p.code for p in held_a} == {p.code for p in held_b}
+    assert not {p.code for p in held_a} & {p.code for p in train_a}
+    # one material per family: a family is never emptied by the split
+    assert held_a == [] and len(train_a) == 14
+    doubled = pairs + [type(p)(p.code + "-b", p.family, p.scan, p.maps) for p in pairs]
+    train_d, held_d = holdout_split(doubled, fraction=0.5, seed=3)
+    assert len(held_d) == 14 and len({p.family for p in held_d}) == 14
+    other = {p.code for p in holdout_split(doubled, fraction=0.5, seed=4)[1]}
+    assert other != {p.code for p in held_d}
+
+
+def test_patches_are_crops_of_the_pair(pairs):
+    data = PairDataset(pairs[:2])
+    x, y = data.sample(3, 16, generator=torch.Generator().manual_seed(0))
+    assert x.shape == (3, 3, 16, 16) and y.shape == (3, 5, 16, 16)
+    assert torch.allclose(y[:, :3].norm(dim=1), torch.ones(()), atol=1e-4)
+    again = data.sample(3, 16, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(x, again[0]) and torch.equal(y, again[1])
+
+
+def test_explicit_path_pairs_train(tmp_path, pairs):
+    result = train([(p.scan, p.maps) for p in pairs[:3]], tmp_path / "run",
+                   TrainConfig(steps=2, adversarial=False, **FAST), progress=False)
+    assert result.step == 2 and checkpoint.require(tmp_path / "run").step == 2
+
+
+def test_loss_falls(tmp_path, pairs):
+    cfg = TrainConfig(steps=20, lr_g=2e-3, **{**FAST, "batch": 4, "log_every": 5, "ckpt_every": 20})
+    result = train(pairs, tmp_path / "run", cfg, progress=False)
+    l1 = [h["l1_normals"] + h["l1_roughness"] + h["l1_specular"] for h in result.history]
+    assert len(l1) == 4 and l1[-1] < 0.9 * l1[0]
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert history["step"] == 20 and [h["step"] for h in history["train"]] == [5, 10, 15, 20]
+    assert {"loss_g", "loss_d", "adv", "style", "freq"} <= set(history["train"][0])
+
+
+def test_resume_reproduces_the_straight_run(tmp_path, pairs):
+    straight = train(pairs, tmp_path / "a", TrainConfig(steps=8, **FAST), progress=False)
+    train(pairs, tmp_path / "b", TrainConfig(steps=4, **FAST), progress=False)
+    resumed = train(pairs, tmp_path / "b", TrainConfig(steps=8, **FAST), resume=True, progress=False)
+    assert resumed.step == 8
+    for name in (checkpoint.GENERATOR_FILE, checkpoint.DISCRIMINATOR_FILE):
+        a, b = weights(tmp_path / "a", name), weights(tmp_path / "b", name)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert straight.history == resumed.history
+
+
+def test_seed_changes_the_weights(tmp_path, pairs):
+    cfg = dict(steps=2, adversarial=False, **FAST)
+    train(pairs, tmp_path / "s0", TrainConfig(seed=0, **cfg), progress=False)
+    train(pairs, tmp_path / "s1", TrainConfig(seed=1, **cfg), progress=False)
+    a, b = weights(tmp_path / "s0"), weights(tmp_path / "s1")
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_baseline_trains_without_discriminator(tmp_path, pairs):
+    result = train(pairs, tmp_path / "base", TrainConfig(steps=2, baseline=True, **FAST), progress=False)
+    ckpt = checkpoint.require(tmp_path / "base")
+    assert not (ckpt.path / checkpoint.DISCRIMINATOR_FILE).exists()
+    assert set(result.history[-1]) == {"step", "loss_g", "l1_normals", "l1_roughness", "l1_specular"}
+
+
+def test_validation_metrics_and_heldout_record(tmp_path, pairs):
+    cfg = TrainConfig(steps=2, adversarial=False, **{**FAST, "val_every": 2})
+    result = train(pairs[:10], tmp_path / "run", cfg, val_pairs=pairs[10:], progress=False)
+    assert [v["step"] for v in result.val_history] == [2]
+    assert {"l_brdf", "angular_deg", "rho_roughness"} <= set(result.val_history[0])
+    record = json.loads((tmp_path / "run" / "heldout.json").read_text())
+    assert record["held_out"] == [p.code for p in pairs[10:]] and len(record["train"]) == 10
+
+
+def test_a_different_run_is_never_overwritten(tmp_path, pairs):
+    run = tmp_path / "run"
+    cfg = TrainConfig(steps=2, adversarial=False, **FAST)
+    train(pairs, run, cfg, progress=False)
+    before = weights(run)
+    with pytest.raises(RunConflict, match="lr_g"):
+        train(pairs, run, TrainConfig(steps=2, adversarial=False, **{**FAST}, lr_g=1e-3), progress=False)
+    with pytest.raises(RunConflict, match="training data"):
+        train(pairs[:5], run, cfg, resume=True, progress=False)
+    with pytest.raises(RunConflict, match="--resume"):
+        train(pairs, run, cfg, progress=False)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(RunConflict, match="not a training run"):
+        train(pairs, tmp_path / "other", cfg, progress=False)
+    assert all(torch.equal(before[k], weights(run)[k]) for k in before)
+
+
+def test_damaged_checkpoints_raise_bad_checkpoint(tmp_path, pairs):
+    run = tmp_path / "run"
+    train(pairs, run, TrainConfig(steps=2, adversarial=False, **FAST), progress=False)
+    assert checkpoint.load_generator(run).checkpoint["step"] == 2
+    ckpt = checkpoint.require(run)
+    with pytest.raises(BadCheckpoint, match="no such run"):
+        checkpoint.load_generator(tmp_path / "nowhere")
+    gen = ckpt.path / checkpoint.GENERATOR_FILE
+    data = gen.read_bytes()
+    gen.write_bytes(data[: len(data) // 2])
+    with pytest.raises(BadCheckpoint, match=f"{gen}.*corrupt"):
+        checkpoint.load_generator(run)
+    gen.write_bytes(data)
+    meta = json.loads((ckpt.path / checkpoint.META_FILE).read_text())
+    meta["generator"]["head_hidden"] = 7
+    (ckpt.path / checkpoint.META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(BadCheckpoint, match="does not match"):
+        checkpoint.load_generator(run)
+    (ckpt.path / checkpoint.META_FILE).write_text("{not json")
+    with pytest.raises(BadCheckpoint, match="meta.json"):
+        checkpoint.load_generator(run)
+    (run / checkpoint.CHECKPOINTS / checkpoint.LATEST).write_text("step-9999999\n")
+    with pytest.raises(BadCheckpoint, match="step-9999999"):
+        checkpoint.load_generator(run)
+
+
+def test_a_failed_save_leaves_the_previous_checkpoint(tmp_path, pairs, monkeypatch):
+    run = tmp_path / "run"
+    train(pairs, run, TrainConfig(steps=4, adversarial=False, **FAST), progress=False)
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(checkpoint.torch, "save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        train(pairs, run, TrainConfig(steps=8, adversarial=False, **FAST), resume=True, progress=False)
+    root = run / checkpoint.CHECKPOINTS
+    assert checkpoint.require(run).step == 4
+    assert sorted(p.name for p in root.iterdir()) == [checkpoint.LATEST, "step-0000004"]
+    assert checkpoint.load_generator(run).checkpoint["step"] == 4
+
+
+KILLED_RUN = """
+import sys, torch
+from umat_al.data import read_library
+from umat_al.train import TrainConfig, train
+torch.set_num_threads(1)
+train(read_library(sys.argv[1]), sys.argv[2],
+      TrainConfig(preset="tiny", steps=10_000, batch=2, patch=32, ckpt_every=1, log_every=1, adversarial=False),
+      progress=False)
+"""
+
+
+def test_sigkill_mid_run_then_resume(tmp_path, library):
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(KILLED_RUN), str(library), str(run)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    latest = run / checkpoint.CHECKPOINTS / checkpoint.LATEST
+    deadline = time.monotonic() + 120
+    try:
+        while not (latest.exists() and checkpoint.require(run).step >= 2):
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "no checkpoint written in time"
+            time.sleep(0.05)
+        time.sleep(0.3)  # somewhere inside a later step or checkpoint write
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    ckpt = checkpoint.require(run)
+    assert checkpoint.load_generator(run).checkpoint["step"] == ckpt.step >= 2
+    result = train(read_library(library), run, TrainConfig(preset="tiny", steps=ckpt.step + 2, batch=2, patch=32,
+                                                           ckpt_every=1, log_every=1, adversarial=False),
+                   resume=True, progress=False)
+    assert result.step == ckpt.step + 2
+    assert [h["step"] for h in result.history] == list(range(1, ckpt.step + 3))
+    assert not list((run / checkpoint.CHECKPOINTS).glob(".*tmp"))
+
+
+def test_pairs_from_paths_needs_unique_stems(tmp_path):
+    with pytest.raises(Exception, match="unique"):
+        pairs_from_paths([(tmp_path / "a" / "x.tif", "m1.exr"), (tmp_path / "b" / "x.tif", "m2.exr")])

@@ -1,0 +1,246 @@
+"""Run checkpoints, written atomically, read back with every fault named.
+
+Layout of a run directory::
+
+    RUN/checkpoints/step-000500/generator.safetensors      G weights
+                               discriminator.safetensors  D weights (absent for L1-only runs)
+                               state.pt                   optimisers, RNG states (torch.save)
+                               meta.json                  step, model configs, sha256 of the files above
+    RUN/checkpoints/LATEST                                name of the newest complete step dir
+
+A checkpoint is assembled in a hidden temp directory and renamed into place (`os.replace`),
+then LATEST is replaced the same way, so a kill at any moment leaves either the previous
+checkpoint or the new one, never half of one.  Loading verifies the sha256 of each file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from umat_al.errors import BadCheckpoint
+
+CHECKPOINTS = "checkpoints"
+LATEST = "LATEST"
+GENERATOR_FILE = "generator.safetensors"
+DISCRIMINATOR_FILE = "discriminator.safetensors"
+STATE_FILE = "state.pt"
+META_FILE = "meta.json"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """One complete checkpoint directory and its metadata."""
+
+    path: Path
+    step: int
+    meta: dict[str, Any]
+
+    @property
+    def run_dir(self) -> Path:
+        return self.path.parent.parent
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write JSON to a temp file beside `path`, fsync, then rename over `path`."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=True, default=str)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a run is shared like any file
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
+         discriminator: torch.nn.Module | None, state: dict[str, Any],
+         meta: dict[str, Any], keep: int = 2) -> Checkpoint:
+    """Write checkpoint `step` of the run, point LATEST at it, keep the newest `keep`."""
+    from safetensors.torch import save_file
+
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"step-{step:07d}"
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=root))
+    try:
+        files = {GENERATOR_FILE: generator}
+        if discriminator is not None:
+            files[DISCRIMINATOR_FILE] = discriminator
+        for fname, module in files.items():
+            tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+            save_file(tensors, str(tmp / fname))
+        torch.save(state, tmp / STATE_FILE)
+        digests = {f: sha256_file(tmp / f) for f in [*files, STATE_FILE]}
+        full_meta = {**meta, "step": step, "sha256": digests}
+        write_json_atomic(tmp / META_FILE, full_meta)
+        for f in digests:
+            with open(tmp / f, "rb") as fh:
+                os.fsync(fh.fileno())
+        os.chmod(tmp, 0o777 & ~_umask())
+        _fsync_dir(tmp)
+        final = root / name
+        if final.exists():  # a step redone after resuming from an older checkpoint
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _write_latest(root, name)
+    _prune(root, keep=keep, current=name)
+    return Checkpoint(final, step, full_meta)
+
+
+def _write_latest(root: Path, name: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{LATEST}.", suffix=".tmp", dir=root)
+    with os.fdopen(fd, "w") as f:
+        f.write(name + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.chmod(tmp, 0o666 & ~_umask())
+    os.replace(tmp, root / LATEST)
+    _fsync_dir(root)
+
+
+def _prune(root: Path, *, keep: int, current: str) -> None:
+    """Delete older step dirs beyond the newest `keep`, and temp dirs of dead writers."""
+    steps = sorted(p for p in root.glob("step-*") if p.is_dir())
+    for old in steps[:-keep] if keep > 0 else []:
+        if old.name != current:
+            shutil.rmtree(old, ignore_errors=True)
+    for stale in root.glob(".step-*.tmp"):
+        shutil.rmtree(stale, ignore_errors=True)
+    for stale in root.glob(f".{LATEST}.*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
+def find(path: str | Path) -> Checkpoint | None:
+    """The checkpoint a run dir's LATEST names (or a step dir itself); None if it has none."""
+    path = Path(path)
+    if (path / META_FILE).is_file():
+        ckpt_dir = path
+    else:
+        root = path / CHECKPOINTS
+        latest = root / LATEST
+        if not latest.is_file():
+            if not path.is_dir():
+                raise BadCheckpoint(f"{path}: no such run directory")
+            return None
+        ckpt_dir = root / latest.read_text().strip()
+        if not (ckpt_dir / META_FILE).is_file():
+            raise BadCheckpoint(f"{latest} names {ckpt_dir.name}, which is missing or incomplete")
+    try:
+        meta = json.loads((ckpt_dir / META_FILE).read_text())
+        step = int(meta["step"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BadCheckpoint(f"{ckpt_dir / META_FILE}: unreadable checkpoint metadata ({e})") from None
+    return Checkpoint(ckpt_dir, step, meta)
+
+
+def require(path: str | Path) -> Checkpoint:
+    """Like `find`, but a run without any checkpoint raises BadCheckpoint."""
+    ckpt = find(path)
+    if ckpt is None:
+        raise BadCheckpoint(f"{path}: no checkpoint yet ({CHECKPOINTS}/{LATEST} is missing); "
+                            f"train first with `umat-al train DATA --out {path}`")
+    return ckpt
+
+
+def _verified(ckpt: Checkpoint, fname: str) -> Path:
+    path = ckpt.path / fname
+    if not path.is_file():
+        raise BadCheckpoint(f"{path}: missing from the checkpoint")
+    want = ckpt.meta.get("sha256", {}).get(fname)
+    if want is None:
+        raise BadCheckpoint(f"{ckpt.path / META_FILE}: no sha256 recorded for {fname}")
+    if sha256_file(path) != want:
+        raise BadCheckpoint(f"{path}: corrupt (sha256 differs from {META_FILE})")
+    return path
+
+
+def load_weights(module: torch.nn.Module, ckpt: Checkpoint, fname: str) -> torch.nn.Module:
+    """Load `fname` of `ckpt` into `module` (strict); any mismatch raises BadCheckpoint."""
+    from safetensors.torch import load_file
+
+    path = _verified(ckpt, fname)
+    try:
+        tensors = load_file(str(path))
+        module.load_state_dict(tensors, strict=True)
+    except (RuntimeError, OSError, ValueError) as e:
+        first = str(e).strip().splitlines()[0][:300]
+        raise BadCheckpoint(f"{path}: does not match the model its {META_FILE} describes "
+                            f"({first})") from None
+    return module
+
+
+def load_state(ckpt: Checkpoint) -> dict[str, Any]:
+    """Optimiser and RNG states saved with the checkpoint."""
+    path = _verified(ckpt, STATE_FILE)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch.load raises many types on a damaged pickle
+        raise BadCheckpoint(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+
+
+def build_generator_from(ckpt: Checkpoint) -> torch.nn.Module:
+    """A fresh Generator with the configuration recorded in the checkpoint (untrained)."""
+    from umat_al.model import Generator
+
+    config = ckpt.meta.get("generator")
+    if not isinstance(config, dict):
+        raise BadCheckpoint(f"{ckpt.path / META_FILE}: no generator configuration")
+    try:
+        return Generator(**config)
+    except (TypeError, ValueError, KeyError) as e:
+        raise BadCheckpoint(f"{ckpt.path / META_FILE}: unknown generator configuration "
+                            f"{config} ({e})") from None
+
+
+def load_generator(run_dir: str | Path) -> torch.nn.Module:
+    """The trained generator of a run (its LATEST checkpoint), in eval mode."""
+    ckpt = require(run_dir)
+    model = load_weights(build_generator_from(ckpt), ckpt, GENERATOR_FILE)
+    model.eval()
+    model.checkpoint = identity(ckpt)
+    return model
+
+
+def identity(ckpt: Checkpoint) -> dict[str, Any]:
+    """What names a trained model in result files: run, step, preset, weights digest."""
+    return {"run": str(ckpt.run_dir.resolve()), "checkpoint": ckpt.path.name, "step": ckpt.step,
+            "preset": ckpt.meta.get("preset"),
+            "generator_sha256": ckpt.meta.get("sha256", {}).get(GENERATOR_FILE)}

@@ -1,0 +1,303 @@
+"""Tiled prediction: maps (and MC-Dropout σ) of a scan of any size, in memory bounded by the tile.
+
+The scan is cut into T×T tiles overlapping by at least O pixels (O <= T/2; a tile shrinks to
+the image where the image is smaller; the last tile of a row or column is moved back to end
+at the image border, so it may overlap more).  Each tile's output is weighted by a separable window that is 1 in the tile's
+middle and rises as sin² over the O pixels of every side that has a neighbouring tile (sides
+on the image border stay 1), so two tiles overlapping by exactly O sum to 1 and any larger
+overlap is normalised by the summed weights.  Tiles go through the network `batch` at a time
+and are accumulated into the output arrays; blended normals are renormalised to unit length.
+With `samples` > 0, every tile goes through `umat_al.uncertainty.mc_predict`, and its
+prediction, per-map σ and σ_BRDF pixel map are blended with the same window.  σ_BRDF of the
+image is the mean of the blended pixel map (the per-pixel log of Eq. 2, averaged over pixels).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from umat_al.errors import UmatError
+
+
+@dataclass
+class TiledPrediction:
+    """maps (5,H,W) float32 in CHANNELS order; σ fields are None unless samples > 0."""
+
+    maps: np.ndarray
+    sigma: dict[str, np.ndarray] | None = None  # name -> (1,H,W)
+    sigma_brdf_map: np.ndarray | None = None  # (1,H,W), per-pixel log value of Eq. 2
+    sigma_brdf: float | None = None
+    sigma_means: dict[str, float] | None = None  # name -> mean σ over pixels
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def tile_starts(length: int, tile: int, overlap: int) -> list[int]:
+    """Start offsets of tiles of size min(tile, length) covering [0, length) with >= overlap shared."""
+    if length <= tile:
+        return [0]
+    stride = tile - overlap
+    starts = list(range(0, length - tile, stride))
+    return starts + [length - tile]
+
+
+def _ramp(size: int, overlap: int, *, left: bool, right: bool) -> torch.Tensor:
+    """1-D window (size,): sin² rise over `overlap` pixels on each side that has a neighbour."""
+    w = torch.ones(size, dtype=torch.float32)
+    o = min(overlap, size // 2)
+    if o > 0:
+        rise = torch.sin(0.5 * math.pi * (torch.arange(o, dtype=torch.float32) + 0.5) / o) ** 2
+        if left:
+            w[:o] = rise
+        if right:
+            w[size - o:] = rise.flip(0)
+    return w
+
+
+def blend_window(top: int, left: int, th: int, tw: int, height: int, width: int,
+                 overlap: int) -> torch.Tensor:
+    """(1,th,tw) weights of the tile at (top, left) in an image of (height, width)."""
+    wy = _ramp(th, overlap, left=top > 0, right=top + th < height)
+    wx = _ramp(tw, overlap, left=left > 0, right=left + tw < width)
+    return (wy[:, None] * wx[None, :])[None]
+
+
+def _as_tensor(scan_rgb) -> torch.Tensor:
+    x = torch.as_tensor(np.asarray(scan_rgb, dtype=np.float32)) if not torch.is_tensor(scan_rgb) \
+        else scan_rgb.detach().float().cpu()
+    if x.ndim != 3 or x.shape[0] != 3:
+        raise UmatError(f"predict_tiled expects a (3,H,W) RGB scan, got shape {tuple(x.shape)}")
+    return x
+
+
+def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap: int = 64,
+                  samples: int = 0, batch: int = 1, seed: int | None = 0,
+                  chunk: int | None = None) -> TiledPrediction:
+    """Maps of a whole scan (3,H,W) predicted tile by tile; σ too when `samples` > 0.
+
+    `overlap` is capped at tile // 2.  `batch` tiles go through the network at once (the peak
+    memory is about `batch` times one tile's activations: ~1 GB for a 512² tile of the paper
+    preset).  `seed` fixes the MC-Dropout masks (tile k uses seed + k), so a repeated call
+    gives the same σ.  `chunk` is passed to mc_predict (how many samples run at once).
+    """
+    if tile < 8 or overlap < 0:
+        raise UmatError(f"tile must be >= 8 and overlap >= 0; got tile={tile}, overlap={overlap}")
+    overlap = min(overlap, tile // 2)
+    if samples < 0 or batch < 1:
+        raise UmatError(f"samples must be >= 0 and batch >= 1; got samples={samples}, batch={batch}")
+    t0 = time.perf_counter()
+    x = _as_tensor(scan_rgb)
+    _, height, width = x.shape
+    th, tw = min(tile, height), min(tile, width)
+    boxes = [(t, l) for t in tile_starts(height, tile, overlap) for l in tile_starts(width, tile, overlap)]
+    acc = {"maps": torch.zeros(5, height, width)}
+    weight = torch.zeros(1, height, width)
+
+    def add(name: str, value: torch.Tensor, top: int, left: int, win: torch.Tensor) -> None:
+        value = value.reshape(-1, th, tw).float()
+        if name not in acc:
+            acc[name] = torch.zeros(value.shape[0], height, width)
+        acc[name][:, top:top + th, left:left + tw] += value * win
+
+    was_training = model.training
+    model.eval()
+    model_s = 0.0
+    try:
+        with torch.no_grad():
+            if samples == 0:
+                for i in range(0, len(boxes), batch):
+                    group = boxes[i:i + batch]
+                    xb = torch.stack([x[:, t:t + th, l:l + tw] for t, l in group])
+                    t1 = time.perf_counter()
+                    yb = model(xb)
+                    model_s += time.perf_counter() - t1
+                    for (t, l), y in zip(group, yb):
+                        win = blend_window(t, l, th, tw, height, width, overlap)
+                        add("maps", y, t, l, win)
+                        weight[:, t:t + th, l:l + tw] += win
+            else:
+                from umat_al.uncertainty import mc_predict
+
+                for k, (t, l) in enumerate(boxes):
+                    t1 = time.perf_counter()
+                    mc = mc_predict(model, x[:, t:t + th, l:l + tw], samples=samples,
+                                    seed=None if seed is None else seed + k,
+                                    **({} if chunk is None else {"chunk": chunk}))
+                    model_s += time.perf_counter() - t1
+                    win = blend_window(t, l, th, tw, height, width, overlap)
+                    add("maps", torch.as_tensor(mc.prediction), t, l, win)
+                    for name, s in mc.sigma_maps.items():
+                        add(f"sigma.{name}", torch.as_tensor(s), t, l, win)
+                    add("sigma_brdf", torch.as_tensor(mc.sigma_brdf_map), t, l, win)
+                    weight[:, t:t + th, l:l + tw] += win
+    finally:
+        model.train(was_training)
+    for v in acc.values():
+        v /= weight
+    maps = acc.pop("maps")
+    maps[:3] /= maps[:3].norm(dim=0, keepdim=True).clamp_min(1e-6)
+    out = TiledPrediction(maps=maps.numpy(), timings={
+        "model_s": model_s, "tiles": float(len(boxes)), "tile_h": float(th), "tile_w": float(tw),
+        "overlap": float(overlap)})
+    if samples > 0:
+        out.sigma = {k.removeprefix("sigma."): v.numpy() for k, v in acc.items() if k.startswith("sigma.")}
+        out.sigma_means = {k: float(v.mean()) for k, v in out.sigma.items()}
+        out.sigma_brdf_map = acc["sigma_brdf"].numpy()
+        out.sigma_brdf = float(acc["sigma_brdf"].double().mean())
+    out.timings["total_s"] = time.perf_counter() - t0
+    return out
+
+
+# --- whole scans to files, and evaluation over held-out materials --------------------------------
+
+#: Lights of the three re-renders (tangent frame, +Z out of the surface); the view is straight down.
+RELIGHTS = {"raking_left": (-0.87, 0.0, 0.5), "raking_top": (0.0, 0.87, 0.5), "overhead": (0.25, 0.25, 0.93)}
+
+
+def relight(maps: np.ndarray, albedo: np.ndarray, light: tuple[float, float, float], *,
+            rows: int = 256) -> np.ndarray:
+    """(3,H,W) radiance of the maps with the scan as albedo under a light of intensity π, viewed
+    from +Z (so a white Lambertian surface lit from overhead is 1); computed in row chunks."""
+    from umat_al.render import render
+
+    lv = torch.tensor([light], dtype=torch.float32)
+    lv = lv / lv.norm(dim=1, keepdim=True)
+    view = torch.tensor([[0.0, 0.0, 1.0]])
+    out = np.empty_like(albedo, dtype=np.float32)
+    m, a = torch.from_numpy(maps), torch.from_numpy(np.ascontiguousarray(albedo, dtype=np.float32))
+    for top in range(0, maps.shape[1], rows):
+        sl = slice(top, top + rows)
+        img = render(m[None, :3, sl], m[None, 3:4, sl], m[None, 4:5, sl], a[None, :, sl], lv, view)
+        out[:, sl] = (math.pi * img[0, 0]).numpy()
+    return out
+
+
+def _scaled(sigma: np.ndarray) -> tuple[np.ndarray, float]:
+    """σ map scaled to [0,1] by its maximum, for a preview; (scaled, scale)."""
+    top = float(np.nanmax(sigma)) if sigma.size else 0.0
+    return (sigma / top if top > 0 else sigma), top
+
+
+def _write_exr(path, channels: dict[str, np.ndarray]) -> None:
+    import os
+    import tempfile
+    from pathlib import Path
+
+    import OpenEXR
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".exr")
+    os.close(fd)
+    try:
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        OpenEXR.File(header, {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}).write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int = 20, tile: int = 512,
+                    overlap: int = 64, seed: int = 0) -> dict:
+    """Predict one scan file and write out_dir/{maps.exr, *.png, sigma.exr, render_*.png, result.json}."""
+    from pathlib import Path
+
+    from umat_al import io
+    from umat_al.checkpoint import write_json_atomic
+    from umat_al.maps import MapStack
+
+    scan = io.read_scan(scan_path)
+    pred = predict_tiled(model, scan.rgb, tile=tile, overlap=overlap, samples=samples, seed=seed)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stack = MapStack.from_array(pred.maps)
+    files = [p.name for p in io.write_maps(out / "maps.exr", stack)]
+    for name, arr, srgb in (("scan", scan.rgb, True), ("normal", (stack.normals + 1) / 2, False),
+                            ("roughness", stack.roughness, False), ("specular", stack.specular, False)):
+        files.append(io.write_preview(out / f"{name}.png", arr, srgb=srgb).name)
+    scales = {}
+    if pred.sigma is not None:
+        for name, s in {**pred.sigma, "brdf": pred.sigma_brdf_map}.items():
+            shown = s - s.min() if name == "brdf" else s  # σ_BRDF is a log: shown from its minimum
+            scaled, scales[name] = _scaled(shown)
+            files.append(io.write_preview(out / f"sigma_{name}.png", scaled, srgb=False).name)
+        _write_exr(out / "sigma.exr", {**{f"sigma.{k}": v[0] for k, v in pred.sigma.items()},
+                                        "sigma_brdf.Y": pred.sigma_brdf_map[0]})
+        files.append("sigma.exr")
+    t = time.perf_counter()
+    for name, light in RELIGHTS.items():
+        files.append(io.write_preview(out / f"render_{name}.png", relight(pred.maps, scan.rgb, light)).name)
+    result = {"scan": str(Path(scan_path).resolve()), "size": list(scan.size), "ppi": scan.ppi,
+              "model": getattr(model, "checkpoint", None), "samples": samples, "tile": tile, "overlap": overlap,
+              "sigma_brdf": pred.sigma_brdf, "sigma": pred.sigma_means,
+              "sigma_preview_scale": scales or None, "lights": RELIGHTS,
+              "timings": {**pred.timings, "render_s": time.perf_counter() - t}, "files": files}
+    write_json_atomic(out / "result.json", result)
+    return result
+
+
+def held_out_pairs(pairs: list, run_dir, *, codes_file=None) -> list:
+    """The pairs a run may be evaluated on: its held-out codes (or those of `codes_file`)."""
+    import json
+    from pathlib import Path
+
+    from umat_al.train import HELDOUT
+
+    path = Path(run_dir) / HELDOUT
+    try:
+        record = json.loads(path.read_text())
+        held, trained = record["held_out"], set(record["train"])
+    except (OSError, ValueError, KeyError) as e:
+        raise UmatError(f"{path}: cannot read the run's held-out codes ({e}); was {run_dir} made by "
+                        f"`umat-al train`?") from None
+    if codes_file is not None:
+        held = [c.strip() for c in Path(codes_file).read_text().splitlines()
+                if c.strip() and not c.lstrip().startswith("#")]
+    leaked = sorted(set(held) & trained)
+    if leaked:
+        raise UmatError(f"refusing to evaluate on {len(leaked)} code(s) the model was trained on: "
+                        f"{', '.join(leaked[:10])}{' …' if len(leaked) > 10 else ''}")
+    by_code = {p.code: p for p in pairs}
+    absent = [c for c in held if c not in by_code]
+    if absent:
+        raise UmatError(f"{len(absent)} held-out code(s) are not in the library: {', '.join(absent[:10])}")
+    if not held:
+        raise UmatError(f"{run_dir} has no held-out codes to evaluate; pass --codes-file")
+    return [by_code[c] for c in held]
+
+
+def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, tile: int = 512,
+                   overlap: int = 64, seed: int = 0,
+                   progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Table-2 metrics (means), artifact rate and Pearson(σ_BRDF, L_BRDF) over `pairs`.
+
+    `progress(done, total, row)` is called after each material."""
+    if not pairs:
+        raise UmatError("nothing to evaluate: the list of materials is empty")
+    from umat_al.data import load_pair
+    from umat_al.metrics import TABLE2_KEYS, artifacts, pearson, table2
+
+    rows = []
+    for i, pair in enumerate(pairs):
+        scan, maps, ppi = load_pair(pair)
+        pred = predict_tiled(model, scan, tile=tile, overlap=overlap, samples=samples, seed=seed)
+        p = torch.from_numpy(pred.maps)  # mc_predict's prediction is the deterministic one
+        row = {"code": pair.code, "family": pair.family, **table2(torch.from_numpy(maps), p),
+               "artifact": bool(artifacts(torch.from_numpy(scan), p, ppi=ppi)["artifact"]),
+               "sigma_brdf": pred.sigma_brdf, **{f"sigma_{k}": v for k, v in (pred.sigma_means or {}).items()}}
+        rows.append(row)
+        if progress is not None:
+            progress(i + 1, len(pairs), row)
+    sig = torch.tensor([r["sigma_brdf"] for r in rows], dtype=torch.float64)
+    err = torch.tensor([r["l_brdf"] for r in rows], dtype=torch.float64)
+    return {"n": len(rows), "samples": samples,
+            "metrics": {k: float(np.mean([r[k] for r in rows])) for k in TABLE2_KEYS},
+            "artifact_rate": float(np.mean([r["artifact"] for r in rows])),
+            "pearson_sigma_lbrdf": pearson(sig, err) if len(rows) >= 2 else None,
+            "per_material": rows}
