@@ -295,16 +295,17 @@ def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: P
             mid = mats[it.code][0]
             if present:
                 summary.present.append(it.code)
-                continue
-            for f in files:
-                tx.put_file(f)
-            h, w = stack.size
-            s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
-                              specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
-                              instrument=instrument, measured_at=when))
-            tx.event("import.measurement", it.code, sha256=list(hashes), file=str(it.path),
-                     instrument=instrument)
-            summary.added.append(it.code)
+            else:
+                for f in files:
+                    tx.put_file(f)
+                h, w = stack.size
+                s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
+                                  specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
+                                  instrument=instrument, measured_at=when))
+                tx.event("import.measurement", it.code, sha256=list(hashes), file=str(it.path),
+                         instrument=instrument)
+                summary.added.append(it.code)
+            # a request is fulfilled by the measurement, new or already in the catalog
             requested = s.scalars(select(Selection).where(Selection.material_id == mid,
                                                           Selection.status == "requested")).all()
             for sel in requested:
@@ -313,7 +314,7 @@ def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: P
                 tx.event("selection.measured", it.code, round_id=sel.round_id)
             if requested:
                 summary.marked_measured.append(it.code)
-            elif campaigns and mats[it.code][1] == "pool":
+            elif campaigns and not present and mats[it.code][1] == "pool":
                 summary.not_requested.append(it.code)
     return summary
 

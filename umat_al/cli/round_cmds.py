@@ -1,3 +1,263 @@
-"""round_cmds"""
+"""Active-learning commands: campaign create/list, round run/status, next, skip, simulate-lab."""
 
-from umat_al.cli import app  # noqa: F401
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from umat_al.cli import app
+from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+
+campaigns = typer.Typer(help="Create and list active-learning campaigns.", no_args_is_help=True)
+rounds = typer.Typer(help="Run and inspect active-learning rounds.", no_args_is_help=True)
+app.add_typer(campaigns, name="campaign")
+app.add_typer(rounds, name="round")
+
+CampaignOption = Annotated[Optional[str], typer.Option(
+    "--campaign", "-c", help="Campaign name [default: the only one].")]
+
+
+def _say(text: str) -> None:
+    console.print(text, soft_wrap=True, highlight=False)
+
+
+def _num(value, digits: int = 4) -> str:
+    return f"{value:.{digits}g}" if isinstance(value, (int, float)) and value == value else "—"
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+@campaigns.command("create")
+@user_errors
+def campaign_create(
+    name: Annotated[str, typer.Argument(help="Campaign name (also its folder under the runs directory).")],
+    strategy: Annotated[str, typer.Option("--strategy", "-s", help="sigma_brdf, random, sigma_normals, "
+                                          "sigma_rough, sigma_spec or sigma_brdf_diverse.")] = "sigma_brdf",
+    budgets: Annotated[str, typer.Option("--budgets", help="Labelled share of the pool per round, in %.")]
+    = "10,20,40,60,80,100",
+    preset: Annotated[str, typer.Option("--preset", help="Model size: tiny, small or paper.")] = "small",
+    steps: Annotated[int, typer.Option("--steps", help="Training steps per round.")] = 2000,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of training, cold start and random picks.")] = 0,
+    warm_start: Annotated[bool, typer.Option("--warm-start", help="Start each round from the previous "
+                                             "round's weights (default: from scratch, as the paper).")] = False,
+    labels: Annotated[str, typer.Option("--labels", help="'catalog': every measured pool material trains; "
+                                        "'campaign': only this campaign's measured requests (experiments).")]
+    = "catalog",
+    options: Annotated[Optional[list[str]], typer.Option(
+        "--set", help="Other setting KEY=VALUE: samples, tile, overlap, score_batch, thumb_side, map_side, "
+                      "or train.KEY for the trainer (train.batch=4).")] = None,
+    db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False,
+) -> None:
+    """Start an active-learning campaign (its first `round run` trains or asks for labels).
+
+    Example: umat-al campaign create lab --strategy sigma_brdf --budgets 10,20,40,60,80,100 --preset small
+    """
+    from catalog.db import open_catalog
+    from pipelines.campaigns import create_campaign, describe, get_campaign, parse_budgets
+    from pipelines.jobs import DEFAULTS
+    from umat_al.errors import UmatError
+
+    settings: dict = {}
+    for item in options or []:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
+        if key.startswith("train."):
+            settings.setdefault("train", {})[key.removeprefix("train.")] = _value(value)
+        elif key in DEFAULTS and key != "train":
+            settings[key] = _value(value)
+        else:
+            raise UmatError(f"--set {key}: unknown setting; known: "
+                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
+    with open_catalog(db, store) as cat:
+        create_campaign(cat, name, strategy=strategy, budgets=parse_budgets(budgets), preset=preset, steps=steps,
+                        seed=seed, warm_start=warm_start, labels=labels, settings=settings)
+        with cat.session() as s:
+            info = describe(s, get_campaign(s, name))
+    if as_json:
+        console.print_json(json.dumps(info.as_dict()))
+        return
+    _say(f"campaign {info.name}: {info.strategy}, budgets {','.join(f'{b:g}' for b in info.budgets)}%, "
+                  f"{info.preset} × {info.steps} steps, seed {info.seed}"
+                  f"{', warm start' if info.warm_start else ''}; pool {info.pool}, {info.labeled} labelled. "
+                  f"Next: `umat-al round run --campaign {info.name}`")
+
+
+@campaigns.command("list")
+@user_errors
+def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
+    """List campaigns with their state, current round, budget and last test metrics.
+
+    Example: umat-al campaign list --json
+    """
+    from catalog.db import open_catalog
+    from pipelines.campaigns import list_campaigns
+
+    with open_catalog(db, store) as cat:
+        infos = list_campaigns(cat)
+    if as_json:
+        console.print_json(json.dumps([i.as_dict() for i in infos]))
+        return
+    if not infos:
+        _say("no campaigns yet; create one with `umat-al campaign create NAME`")
+        return
+    table = Table("campaign", "strategy", "round", "budget %", "state", "labelled", "L_BRDF", "angular °")
+    for i in infos:
+        last = i.last_metrics or {}
+        table.add_row(i.name, i.strategy, "—" if i.round is None else str(i.round), _num(i.budget),
+                      i.state, f"{i.labeled}/{i.pool}", _num(last.get("l_brdf")), _num(last.get("angular_deg")))
+    console.print(table)
+
+
+@rounds.command("run")
+@user_errors
+def round_run(campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None,
+              as_json: JsonOption = False) -> None:
+    """Do whatever the campaign's round needs now (train, score, select), then return; cron calls this.
+
+    Safe to run twice, after a kill, and concurrently: a second process exits at once with code 75.
+    Example: umat-al round run --campaign lab
+    """
+    from catalog.db import open_catalog
+    from pipelines.rounds import run
+
+    def log(line: str) -> None:
+        err_console.print(line, highlight=False, soft_wrap=True)
+
+    with open_catalog(db, store) as cat:
+        result = run(cat, campaign, log=log, progress=sys.stderr.isatty())
+    if as_json:
+        console.print_json(json.dumps(result.as_dict()))
+        return
+    where = f"campaign {result.campaign}: round {result.round} {result.state}"
+    if result.finished:
+        _say(f"{where}; the campaign is finished (`umat-al report --campaign {result.campaign}`)")
+    elif result.waiting_for:
+        shown = ", ".join(result.waiting_for[:12]) + (" …" if len(result.waiting_for) > 12 else "")
+        _say(f"{where}; waiting for {len(result.waiting_for)} measurement(s): {shown} "
+                      f"(`umat-al next` lists them; import them or `umat-al skip CODE --reason …`)")
+    else:
+        _say(where + ("" if result.actions else "; nothing to do"))
+
+
+@rounds.command("status")
+@user_errors
+def round_status(campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None,
+                 as_json: JsonOption = False) -> None:
+    """Show a campaign's rounds, the current state, what it waits for, and who holds its lease.
+
+    Example: umat-al round status --campaign lab --json
+    """
+    from catalog.db import open_catalog
+    from pipelines.rounds import status
+
+    with open_catalog(db, store) as cat:
+        st = status(cat, campaign)
+    if as_json:
+        console.print_json(json.dumps(st))
+        return
+    table = Table("round", "budget %", "strategy", "state", "trained on", "L_BRDF", "angular °", "train s")
+    for r in st["rounds"]:
+        table.add_row(str(r["index"]), _num(r["budget"]), r["strategy"], r["state"],
+                      "—" if r["n_train"] is None else str(r["n_train"]), _num(r["l_brdf"]),
+                      _num(r["angular_deg"]), _num(r["timings"].get("train_s"), 3))
+    console.print(table)
+    sel = st["selections"]
+    _say(f"campaign {st['campaign']}: round {st['round']} {st['state']}"
+                  f"{' (finished)' if st['campaign_done'] else ''}; labelled {st['labeled']}/{st['pool']}; "
+                  f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
+    if st["lease"]["holder"]:
+        _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
+                      f"(expires {st['lease']['expires']})")
+    if st["error"]:
+        _say(f"[red]last error:[/red] {st['error']}", highlight=False)
+
+
+@app.command("next")
+@user_errors
+def next_(campaign: CampaignOption = None,
+          k: Annotated[Optional[int], typer.Option("--k", "-k", help="Show only the first K.")] = None,
+          fmt: Annotated[str, typer.Option("--format", help="table, csv or json.")] = "table",
+          db: DbOption = None, store: StoreOption = None) -> None:
+    """The worklist: which swatches to measure next, why, and a thumbnail of each with its σ_BRDF map.
+
+    Example: umat-al next --k 10 --format csv > worklist.csv
+    """
+    from catalog.db import open_catalog
+    from pipelines.rounds import worklist
+    from umat_al.errors import UmatError
+
+    if fmt not in ("table", "csv", "json"):
+        raise UmatError(f"--format {fmt!r}: expected table, csv or json")
+    with open_catalog(db, store) as cat:
+        name, items = worklist(cat, campaign, k=k)
+    if fmt == "json":
+        console.print_json(json.dumps([i.as_dict() for i in items]))
+        return
+    if fmt == "csv":
+        writer = csv.writer(sys.stdout)
+        writer.writerow(["code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round"])
+        for i in items:
+            writer.writerow([i.code, i.family, i.rank, "" if i.sigma_brdf is None else f"{i.sigma_brdf:.6g}",
+                             i.reason, i.thumbnail or "", i.round])
+        return
+    if not items:
+        _say(f"campaign {name}: nothing requested now (`umat-al round status` says why)")
+        return
+    table = Table("rank", "code", "family", "σ_BRDF", "why", "thumbnail", title=f"campaign {name}: measure next")
+    for i in items:
+        table.add_row(str(i.rank), i.code, i.family, _num(i.sigma_brdf), i.reason, i.thumbnail or "—")
+    console.print(table)
+
+
+@app.command("skip")
+@user_errors
+def skip_(code: Annotated[str, typer.Argument(help="Material code on the worklist.")],
+          reason: Annotated[str, typer.Option("--reason", help="Why it cannot be measured.")],
+          campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None) -> None:
+    """Mark a requested swatch as not measurable; the next round picks a replacement.
+
+    Example: umat-al skip S0042 --reason "too thick for the sample holder"
+    """
+    from catalog.db import open_catalog
+    from pipelines.rounds import skip
+
+    with open_catalog(db, store) as cat:
+        name = skip(cat, code, reason=reason, campaign=campaign)
+    _say(f"campaign {name}: {code} skipped ({reason.strip()}); the next round picks a replacement")
+
+
+@app.command("simulate-lab")
+@user_errors
+def simulate_lab_(library: Annotated[Path, typer.Option("--library", help="Library folder with manifest.csv.")],
+                  campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None,
+                  as_json: JsonOption = False) -> None:
+    """Import from a library folder the measurements of exactly the materials now requested.
+
+    Example: umat-al simulate-lab --library demo/library --campaign demo
+    """
+    from catalog.db import open_catalog
+    from pipelines.simulate_lab import simulate_lab
+
+    with open_catalog(db, store) as cat:
+        summary = simulate_lab(cat, library, campaign=campaign)
+    if as_json:
+        console.print_json(json.dumps(summary.as_dict()))
+        return
+    if not summary.requested:
+        _say(f"campaign {summary.campaign}: nothing requested; nothing imported")
+        return
+    _say(f"campaign {summary.campaign}: measured {len(summary.imported)} requested material(s)"
+                  + (f", {len(summary.already_measured)} already in the catalog" if summary.already_measured
+                     else "") + "; next: `umat-al round run`")

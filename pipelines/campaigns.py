@@ -1,0 +1,218 @@
+"""Campaigns: creating one, finding one, listing them, and what its pool looks like right now.
+
+A campaign's budgets are percentages of the pool that is labelled at each round (default
+10, 20, 40, 60, 80, 100), strictly increasing within (0, 100].  Which pool materials count as
+labelled for a campaign depends on its `labels` setting:
+
+- ``catalog`` (default, the live lab): every pool material with a measurement in the catalog.
+- ``campaign`` (experiments that run several campaigns on one catalog): only the materials
+  this campaign requested and that have since been measured, so one strategy's picks do not
+  leak into another's training set.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from catalog.db import Catalog
+from catalog.errors import CatalogConflict
+from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
+from umat_al.errors import UmatError
+from umat_al.strategies import get_strategy
+
+DEFAULT_BUDGETS = (10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
+DEFAULT_PRESET = "small"
+DEFAULT_STEPS = 2000
+LABEL_MODES = ("catalog", "campaign")
+
+
+class BadSchedule(UmatError):
+    """A budget schedule that is not strictly increasing percentages within (0, 100]."""
+
+
+class UnknownCampaign(UmatError):
+    """No campaign of that name (or several campaigns and none named)."""
+
+
+def parse_budgets(text: str) -> list[float]:
+    """'10,20,40' -> [10.0, 20.0, 40.0], checked."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise BadSchedule(f"budgets {text!r}: expected comma-separated percentages like 10,20,40,100") from None
+    return check_budgets(values)
+
+
+def check_budgets(budgets: list[float] | tuple[float, ...]) -> list[float]:
+    values = [float(b) for b in budgets]
+    if not values:
+        raise BadSchedule("the budget schedule is empty; give percentages like 10,20,40,60,80,100")
+    shown = ",".join(f"{b:g}" for b in values)
+    bad = [b for b in values if not (0 < b <= 100) or not math.isfinite(b)]
+    if bad:
+        raise BadSchedule(f"budgets {shown}: {', '.join(f'{b:g}' for b in bad)} outside (0, 100]; "
+                          f"budgets are percentages of the pool")
+    for a, b in zip(values, values[1:]):
+        if b <= a:
+            raise BadSchedule(f"budgets {shown}: not strictly increasing ({a:g} then {b:g}); "
+                              f"each round labels more of the pool than the one before")
+    return values
+
+
+def target_count(budget: float, n_pool: int) -> int:
+    """How many pool materials a budget (percent) means: at least that share, rounded up."""
+    return min(n_pool, math.ceil(budget * n_pool / 100 - 1e-9))
+
+
+def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
+                    budgets: list[float] | tuple[float, ...] = DEFAULT_BUDGETS,
+                    preset: str = DEFAULT_PRESET, steps: int = DEFAULT_STEPS, seed: int = 0,
+                    warm_start: bool = False, labels: str = "catalog",
+                    settings: dict[str, Any] | None = None, actor: str = "cli") -> Campaign:
+    """Add a campaign; every setting is checked first (nothing is written on an error)."""
+    from umat_al.model import PRESETS
+
+    name = name.strip()
+    if not name or "/" in name or name.startswith("."):
+        raise UmatError(f"campaign name {name!r}: give a non-empty name without '/' (it names a folder)")
+    get_strategy(strategy)
+    budgets = check_budgets(budgets)
+    if preset not in PRESETS:
+        raise UmatError(f"unknown model preset {preset!r}; known: {', '.join(PRESETS)}")
+    if steps < 1:
+        raise UmatError(f"--steps {steps}: training needs at least 1 step")
+    if labels not in LABEL_MODES:
+        raise UmatError(f"labels {labels!r}: expected one of {', '.join(LABEL_MODES)}")
+    with cat.transaction(actor=actor) as tx:
+        if tx.session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:
+            raise CatalogConflict(f"a campaign named {name!r} already exists; pick another name "
+                                  f"(`umat-al campaign list` shows them)")
+        camp = Campaign(name=name, strategy=strategy, budgets=budgets, preset=preset, steps=steps,
+                        seed=seed, warm_start=warm_start, settings={"labels": labels, **(settings or {})})
+        tx.session.add(camp)
+        tx.session.flush()
+        tx.event("campaign.create", name, strategy=strategy, budgets=budgets, preset=preset, steps=steps,
+                 seed=seed, warm_start=warm_start, labels=labels)
+    return camp
+
+
+def get_campaign(session: Session, name: str | None) -> Campaign:
+    """Campaign `name`; without a name, the only campaign (an error if there are 0 or several)."""
+    if name is not None:
+        camp = session.scalar(select(Campaign).where(Campaign.name == name))
+        if camp is None:
+            known = ", ".join(session.scalars(select(Campaign.name).order_by(Campaign.name))) or "none"
+            raise UnknownCampaign(f"no campaign named {name!r} (campaigns: {known})")
+        return camp
+    camps = list(session.scalars(select(Campaign).order_by(Campaign.name)))
+    if not camps:
+        raise UnknownCampaign("no campaigns yet; create one with `umat-al campaign create NAME`")
+    if len(camps) > 1:
+        raise UnknownCampaign(f"{len(camps)} campaigns ({', '.join(c.name for c in camps)}); "
+                              f"say which with --campaign")
+    return camps[0]
+
+
+def current_round(session: Session, camp: Campaign) -> Round | None:
+    return session.scalar(select(Round).where(Round.campaign_id == camp.id)
+                          .order_by(Round.index.desc()).limit(1))
+
+
+@dataclass
+class Pool:
+    """A campaign's view of the pool: which materials are labelled, waiting, skipped."""
+
+    family: dict[int, str]                 # every pool material (with a scan): id -> family
+    code: dict[int, str]
+    labeled: set[int] = field(default_factory=set)
+    requested: set[int] = field(default_factory=set)   # asked for, not yet measured
+    skipped: set[int] = field(default_factory=set)
+
+    @property
+    def size(self) -> int:
+        return len(self.family)
+
+    @property
+    def unlabeled(self) -> set[int]:
+        return set(self.family) - self.labeled
+
+    def candidates(self) -> set[int]:
+        """What may still be picked: unlabelled, not waiting, not skipped by this campaign."""
+        return self.unlabeled - self.requested - self.skipped
+
+    def labeled_by_family(self) -> dict[str, int]:
+        out: dict[str, int] = defaultdict(int)
+        for mid in self.labeled:
+            out[self.family[mid]] += 1
+        return dict(out)
+
+
+def pool(session: Session, camp: Campaign) -> Pool:
+    """The campaign's pool now (materials of the test split are never in it)."""
+    rows = session.execute(select(Material.id, Material.code, Family.name)
+                           .join(Family, Material.family_id == Family.id)
+                           .where(Material.split == "pool",
+                                  Material.id.in_(select(Scan.material_id)))).all()
+    p = Pool(family={mid: fam for mid, _, fam in rows}, code={mid: code for mid, code, _ in rows})
+    measured = set(session.scalars(select(Measurement.material_id).where(
+        Measurement.material_id.in_(list(p.family)))))
+    sels = session.execute(select(Selection.material_id, Selection.status)
+                           .join(Round, Selection.round_id == Round.id)
+                           .where(Round.campaign_id == camp.id)).all()
+    asked = {mid for mid, status in sels if status != "skipped"}
+    p.skipped = {mid for mid, status in sels if status == "skipped"} - measured
+    mode = (camp.settings or {}).get("labels", "catalog")
+    p.labeled = measured if mode == "catalog" else measured & asked
+    p.requested = {mid for mid, status in sels if status == "requested"} - p.labeled
+    return p
+
+
+@dataclass(frozen=True)
+class CampaignInfo:
+    name: str
+    strategy: str
+    budgets: list[float]
+    preset: str
+    steps: int
+    seed: int
+    warm_start: bool
+    labels: str
+    state: str
+    round: int | None
+    budget: float | None
+    labeled: int
+    pool: int
+    last_metrics: dict[str, Any] | None
+    lease_holder: str | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def describe(session: Session, camp: Campaign) -> CampaignInfo:
+    rnd = current_round(session, camp)
+    p = pool(session, camp)
+    evaluated = session.scalar(select(Round).where(Round.campaign_id == camp.id, Round.metrics.is_not(None))
+                               .order_by(Round.index.desc()).limit(1))
+    last = None
+    if evaluated is not None:
+        test = dict((evaluated.metrics or {}).get("test") or {})
+        last = {"round": evaluated.index, "budget": evaluated.budget,
+                "n_train": (evaluated.metrics or {}).get("n_train"), **test}
+    return CampaignInfo(name=camp.name, strategy=camp.strategy, budgets=list(camp.budgets), preset=camp.preset,
+                        steps=camp.steps, seed=camp.seed, warm_start=camp.warm_start,
+                        labels=(camp.settings or {}).get("labels", "catalog"),
+                        state="new" if rnd is None else rnd.state, round=None if rnd is None else rnd.index,
+                        budget=None if rnd is None else rnd.budget, labeled=len(p.labeled), pool=p.size,
+                        last_metrics=last, lease_holder=camp.lease_holder)
+
+
+def list_campaigns(cat: Catalog) -> list[CampaignInfo]:
+    with cat.session() as s:
+        return [describe(s, c) for c in s.scalars(select(Campaign).order_by(Campaign.name))]

@@ -1,0 +1,141 @@
+"""Where campaign artifacts live on disk, and stored files under names the readers understand.
+
+    runs_dir(cat)/<campaign>/round-<index>/
+        model/            the training run directory (checkpoints, log)
+        data/             links to the stored scans and maps this round read, named by code
+        thumbs/{code}.png scan | σ_BRDF map of each pick
+        report.html, report.json
+
+`runs_dir` is `X.runs/` beside the SQLite file `X.db`, else `./umat-al.runs`; the environment
+variable UMAT_AL_RUNS overrides both.  The store names files by hash without a suffix, so the
+image readers (which go by suffix) get symbolic links `data/scans/{code}.tif` → store file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sqlalchemy.engine import make_url
+
+from catalog.db import Catalog
+from catalog.models import Measurement, Scan
+from umat_al.errors import UmatError
+
+MODEL = "model"
+THUMBS = "thumbs"
+DATA = "data"
+
+
+def runs_dir(cat: Catalog) -> Path:
+    """The folder that holds every campaign's round directories."""
+    if os.environ.get("UMAT_AL_RUNS"):
+        return Path(os.environ["UMAT_AL_RUNS"])
+    url = make_url(cat.url)
+    database = url.database or ""
+    if url.get_backend_name() == "sqlite" and database not in ("", ":memory:") \
+            and not database.startswith("file:"):
+        return Path(database).with_suffix(".runs")
+    return Path("umat-al.runs")
+
+
+def round_dir(cat: Catalog, campaign: str, index: int) -> Path:
+    return runs_dir(cat) / campaign / f"round-{index}"
+
+
+def model_dir(cat: Catalog, campaign: str, index: int) -> Path:
+    return round_dir(cat, campaign, index) / MODEL
+
+
+def thumb_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
+    return round_dir(cat, campaign, index) / THUMBS / f"{code}.png"
+
+
+def _link(target: Path, link: Path) -> Path:
+    """`link` → `target` (absolute), replacing a link that points elsewhere; atomic."""
+    target = target.resolve()
+    if not target.is_file():
+        raise UmatError(f"{target}: stored file is missing; run `umat-al fsck` to check the store")
+    if link.is_symlink() and Path(os.readlink(link)) == target:
+        return link
+    link.parent.mkdir(parents=True, exist_ok=True)
+    tmp = link.with_name(f".{link.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
+    return link
+
+
+def _suffix(filename: str, default: str) -> str:
+    suffix = Path(filename).suffix.lower()
+    return suffix or default
+
+
+def link_scan(cat: Catalog, scan: Scan, code: str, folder: Path) -> Path:
+    """`folder/scans/{code}{suffix}` → the stored scan file."""
+    return _link(cat.store.path(scan.sha256), folder / "scans" / f"{code}{_suffix(scan.filename, '.tif')}")
+
+
+def link_measurement(cat: Catalog, m: Measurement, code: str, folder: Path) -> Path:
+    """The path to read a stored measurement from: `{code}.exr`, or `{code}_normal.png` and siblings."""
+    maps = folder / "maps"
+    suffix = _suffix(m.filename, ".exr")
+    hashes = (m.normals_sha256, m.roughness_sha256, m.specular_sha256)
+    if len(set(hashes)) == 1:
+        return _link(cat.store.path(hashes[0]), maps / f"{code}{'.exr' if suffix == '.exr' else suffix}")
+    links = [_link(cat.store.path(sha), maps / f"{code}_{name}{suffix}")
+             for sha, name in zip(hashes, ("normal", "roughness", "specular"))]
+    return links[0]
+
+
+# --- small images the curators look at -----------------------------------------------------------
+
+def shrink(arr, side: int):
+    """(C,H,W) → at most `side` pixels on the long side, by block means (no new dependency)."""
+    import numpy as np
+
+    c, h, w = arr.shape
+    f = max(1, -(-max(h, w) // side))
+    if f == 1:
+        return arr
+    hh, ww = h // f * f, w // f * f
+    return arr[:, :hh, :ww].reshape(c, hh // f, f, ww // f, f).mean(axis=(2, 4))
+
+
+def npy_bytes(arr) -> bytes:
+    """An array as .npy bytes (float16: a σ map for display, not for arithmetic)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr, dtype=np.float16), allow_pickle=False)
+    return buf.getvalue()
+
+
+def thumbnail(path: Path, scan_path: Path, sigma_npy: bytes | None, *, side: int = 128) -> Path:
+    """`path`: the scan (sRGB) beside its σ_BRDF pixel map (magma, min→max of that map)."""
+    import io
+
+    import numpy as np
+    from matplotlib import colormaps
+
+    from umat_al import io as images
+
+    rgb = shrink(images.read_scan(scan_path).rgb, side)
+    panels = [np.clip(images.linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1)]
+    if sigma_npy is not None:
+        sigma = np.load(io.BytesIO(sigma_npy), allow_pickle=False).astype(np.float32)
+        sigma = shrink(sigma.reshape(-1, *sigma.shape[-2:])[:1], side)[0]
+        lo, hi = np.nanmin(sigma), np.nanmax(sigma)
+        unit = (sigma - lo) / (hi - lo) if hi > lo else np.zeros_like(sigma)
+        heat = colormaps["magma"](np.nan_to_num(unit))[..., :3].transpose(2, 0, 1)
+        h, w = panels[0].shape[1:]
+        if heat.shape[1:] != (h, w):  # a σ map stored smaller than the scan: nearest-neighbour up
+            yi = np.minimum(np.arange(h) * heat.shape[1] // h, heat.shape[1] - 1)
+            xi = np.minimum(np.arange(w) * heat.shape[2] // w, heat.shape[2] - 1)
+            heat = heat[:, yi][:, :, xi]
+        gap = np.ones((3, h, max(2, w // 32)), dtype=np.float32)
+        panels += [gap, heat.astype(np.float32)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return images.write_preview(path, np.concatenate(panels, axis=2), srgb=False)

@@ -1,0 +1,299 @@
+"""Rounds end to end on a 64² synthetic library: cold start, training, scoring, selecting, done.
+
+The helpers at the top (`library`, `make_lab`, `cli`, `counts`, …) are shared with
+test_round_faults.py and test_worklist_cli.py, which import them from here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select, update
+from typer.testing import CliRunner
+
+from catalog.db import Catalog, init_catalog
+from catalog.models import (Campaign, Checkpoint, Event, Family, Material, Measurement, Round, Score,
+                            Selection)
+from pipelines.campaigns import create_campaign
+from pipelines.importing import import_measurements, import_scans
+from umat_al.cli import app
+
+runner = CliRunner()
+#: Small and fast: tiny model, 4 MC samples, 32 px patches, L1-only training (the GAN is
+#: trained by the whole-campaign test only).
+FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 5,
+        "train": {"batch": 2, "patch": 32, "ckpt_every": 10, "log_every": 5, "baseline": True}}
+GAN = {"train": {"batch": 2, "patch": 32, "ckpt_every": 10, "log_every": 5, "cutmix_warmup": 10}}
+TEST_FAMILIES = ("crepe", "jersey", "leather", "satin")
+
+
+# --- shared helpers ------------------------------------------------------------------------------
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One intra-op thread: on a shared 2-core machine (and under xdist) more threads only spin."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def library(tmp_path_factory) -> Path:
+    """A 28-material (2 per family) 64² synthetic library, made once per session (per worker)."""
+    from umat_al.synth import write_library
+
+    out = tmp_path_factory.getbasetemp() / "synth-28-64"
+    if not (out / "manifest.csv").is_file():
+        write_library(out, n=28, size=64, seed=5)
+    return out
+
+
+def manifest_rows(library: Path) -> dict[str, dict]:
+    with open(library / "manifest.csv", newline="") as fh:
+        return {r["code"]: r for r in csv.DictReader(fh)}
+
+
+def make_lab(tmp_path: Path, library: Path, *, budgets=(25, 50, 100), strategy="sigma_brdf", steps=10,
+             measured_pool: tuple[str, ...] = (), **campaign) -> Catalog:
+    """A catalog with the library's scans, one material of each TEST_FAMILIES in the test split
+    (measured: what every round is evaluated on), and campaign `lab`."""
+    cat = init_catalog(str(tmp_path / "lab.db"), tmp_path / "lab.store")
+    import_scans(cat, manifest=library / "manifest.csv")
+    rows = manifest_rows(library)
+    test = [next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES]
+    with cat.session() as s:
+        s.execute(update(Material).where(Material.code.in_(test)).values(split="test"))
+    measure(cat, library, [*test, *measured_pool])
+    create_campaign(cat, "lab", strategy=strategy, budgets=budgets, preset="tiny", steps=steps, seed=1,
+                    settings={**FAST, **campaign.pop("settings", {})}, **campaign)
+    return cat
+
+
+def clone(prepared: Path, into: Path) -> Catalog:
+    """A copy of the lab (database, store, runs) that make_lab put in `prepared`, opened."""
+    from catalog.db import open_catalog
+
+    for name in ("lab.db", "lab.db-wal", "lab.db-shm", "lab.store", "lab.runs"):
+        if (prepared / name).is_dir():
+            shutil.copytree(prepared / name, into / name, symlinks=True)
+        elif (prepared / name).exists():
+            shutil.copy2(prepared / name, into / name)
+    return open_catalog(str(into / "lab.db"), into / "lab.store")
+
+
+def measure(cat: Catalog, library: Path, codes) -> None:
+    """Import the library's measurements of `codes`."""
+    rows = manifest_rows(library)
+    if codes:
+        import_measurements(cat, [library / rows[c]["maps"] for c in codes], manifest=library / "manifest.csv")
+
+
+def db_args(cat: Catalog) -> list[str]:
+    return ["--db", cat.url.removeprefix("sqlite:///"), "--store", str(cat.store.root)]
+
+
+def cli(cat: Catalog, *args: str):
+    return runner.invoke(app, [*args, *db_args(cat)], catch_exceptions=False)
+
+
+def umat_al(cat: Catalog, *args: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    """`umat-al ARGS` as a separate process (for kills and concurrency)."""
+    exe = Path(sys.executable).with_name("umat-al")
+    return subprocess.Popen([str(exe), *args, *db_args(cat)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}, **kw)
+
+
+def counts(cat: Catalog) -> dict[str, int]:
+    with cat.session() as s:
+        return {m.__name__: s.scalar(select(func.count()).select_from(m))
+                for m in (Round, Checkpoint, Score, Selection, Measurement, Event)}
+
+
+def selections(cat: Catalog, index: int | None = None) -> list[tuple[int, str, str, str]]:
+    """(round index, code, family, status) of every selection, by round and rank."""
+    with cat.session() as s:
+        q = (select(Round.index, Material.code, Family.name, Selection.status)
+             .join(Round, Selection.round_id == Round.id).join(Material, Selection.material_id == Material.id)
+             .join(Family, Material.family_id == Family.id).order_by(Round.index, Selection.rank))
+        if index is not None:
+            q = q.where(Round.index == index)
+        return [tuple(r) for r in s.execute(q)]
+
+
+def round_states(cat: Catalog) -> list[tuple[int, str, str, float]]:
+    with cat.session() as s:
+        return [tuple(r) for r in s.execute(select(Round.index, Round.strategy, Round.state, Round.budget)
+                                            .order_by(Round.index))]
+
+
+def split_test_codes(cat: Catalog) -> set[str]:
+    with cat.session() as s:
+        return set(s.scalars(select(Material.code).where(Material.split == "test")))
+
+
+# --- cold start ----------------------------------------------------------------------------------
+
+def test_cold_start_requests_a_random_pick_stratified_by_family(tmp_path, library):
+    cat = make_lab(tmp_path, library)
+    r = cli(cat, "round", "run")
+    assert r.exit_code == 0, r.output
+    assert "waiting for 6 measurement(s)" in r.output  # 25% of the 24 pool materials
+    assert round_states(cat) == [(0, "cold_start", "awaiting_labels", 25.0)]
+    picks = selections(cat, 0)
+    assert len(picks) == 6 and len({fam for _, _, fam, _ in picks}) == 6
+    assert not {code for _, code, _, _ in picks} & split_test_codes(cat)
+    with cat.session() as s:
+        assert s.scalar(select(func.count()).select_from(Checkpoint)) == 0  # no model for a cold start
+
+
+def test_cold_start_counts_what_is_already_measured(tmp_path, library):
+    rows = manifest_rows(library)
+    pre = [c for c in sorted(rows) if rows[c]["family"] in ("pile", "rib")][:4]  # both of pile and rib
+    cat = make_lab(tmp_path, library, measured_pool=tuple(pre))
+    assert cli(cat, "round", "run").exit_code == 0
+    picks = selections(cat, 0)
+    assert len(picks) == 2  # 6 needed, 4 measured
+    assert not {fam for _, _, fam, _ in picks} & {"pile", "rib"}
+
+
+def test_cold_start_is_seeded(tmp_path, library):
+    a = make_lab(tmp_path / "a", library)
+    b = make_lab(tmp_path / "b", library)
+    assert cli(a, "round", "run").exit_code == 0 and cli(b, "round", "run").exit_code == 0
+    assert selections(a) == selections(b)
+
+
+def test_enough_labels_skips_the_cold_start(tmp_path, library):
+    rows = manifest_rows(library)
+    pool = sorted(set(rows) - {next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES})
+    cat = make_lab(tmp_path, library, budgets=(25, 100), steps=2, measured_pool=tuple(pool[:6]))
+    r = cli(cat, "round", "run", "--json")
+    assert r.exit_code == 0, r.output
+    states = round_states(cat)
+    assert states[0][:2] == (0, "sigma_brdf")
+
+
+# --- a whole campaign ----------------------------------------------------------------------------
+
+def drive(cat: Catalog, library: Path, *, limit: int = 12) -> list[str]:
+    """round run + simulate-lab until the campaign is finished; the outputs of round run."""
+    outputs = []
+    for _ in range(limit):
+        r = cli(cat, "round", "run")
+        assert r.exit_code == 0, r.output
+        outputs.append(r.output)
+        if "finished" in r.output:
+            return outputs
+        lab = cli(cat, "simulate-lab", "--library", str(library))
+        assert lab.exit_code == 0, lab.output
+    raise AssertionError(f"campaign not finished after {limit} rounds: {round_states(cat)}")
+
+
+def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, library):
+    cat = make_lab(tmp_path, library, settings=GAN)
+    drive(cat, library)
+    assert round_states(cat) == [(0, "cold_start", "done", 25.0), (1, "sigma_brdf", "done", 25.0),
+                                 (2, "sigma_brdf", "done", 50.0), (3, "sigma_brdf", "done", 100.0)]
+    test = split_test_codes(cat)
+    picked = {code for _, code, _, _ in selections(cat)}
+    assert len(picked) == 24 and not picked & test
+    with cat.session() as s:
+        rounds = list(s.scalars(select(Round).order_by(Round.index)))
+        for r in rounds[1:]:
+            trained = set(json.loads((Path(r.checkpoint.path).parent / "data" / "train.json").read_text())["codes"])
+            assert not trained & test
+            m = r.metrics
+            assert m["n_train"] == len(trained) and m["budget"] == r.budget
+            assert {p["code"] for p in m["per_material"]} == test
+            assert set(m["test"]) >= {"l_brdf", "angular_deg", "rough_l1", "rough_rho", "spec_l1", "spec_rho",
+                                      "artifact_rate", "pearson_sigma_lbrdf"}
+            assert m["test"]["l_brdf"] > 0 and 0 <= m["test"]["artifact_rate"] <= 1
+            assert len(m["embedding"]["points"]) == 28 and m["train_curve"]
+            assert m["model"]["steps"] == 10 and m["model"]["sha256"] == r.checkpoint.sha256
+            assert set(r.timings) >= {"train_s", "score_s", "evaluate_s"}
+        # n_train grows 6 -> 12 -> 24; round 1 scored the 18 unlabelled, round 2 the 12 left.
+        assert [r.metrics["n_train"] for r in rounds[1:]] == [6, 12, 24]
+        assert [len(r.scores) for r in rounds] == [0, 18, 12, 0]
+        picked_r1 = {sel.material.code for sel in rounds[1].selections}
+        points = {p["code"]: p["picked"] for p in rounds[1].metrics["embedding"]["points"]}
+        assert {c for c, flag in points.items() if flag} == picked_r1 and len(picked_r1) == 6
+        assert all(sc.map_sha256 and cat.store.has(sc.map_sha256) for sc in rounds[1].scores)
+        assert rounds[3].selections == []  # the last budget selects nothing
+    st = json.loads(cli(cat, "round", "status", "--json").output)
+    assert st["campaign_done"] is True and st["state"] == "done"
+
+
+@pytest.fixture(scope="module")
+def round1(tmp_path_factory, library) -> Path:
+    """A lab whose round 1 (trained on the 6 cold-start picks) awaits its 6 requests."""
+    folder = tmp_path_factory.mktemp("round1")
+    cat = make_lab(folder, library)
+    assert cli(cat, "round", "run").exit_code == 0  # the cold start
+    assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
+    r = cli(cat, "round", "run")  # round 1 trains, scores, selects
+    assert r.exit_code == 0 and "waiting for 6" in r.output, r.output
+    cat.close()
+    return folder
+
+
+def test_selection_follows_the_strategy(round1, tmp_path):
+    cat = clone(round1, tmp_path)
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        sigma = {sc.scan.material.code: sc.sigma_brdf for sc in r1.scores}
+        picked = [sel.material.code for sel in r1.selections]
+        reasons = [sel.reason for sel in r1.selections]
+    ranked = sorted(sigma, key=lambda c: (-sigma[c], c))
+    assert len(sigma) == 18 and picked == ranked[:6]
+    assert reasons[0].startswith("\u03c3_BRDF ") and "1st highest of 18 unmeasured" in reasons[0]
+    assert reasons[5].endswith("6th highest of 18 unmeasured")
+
+
+def test_run_twice_does_nothing_twice(round1, tmp_path):
+    cat = clone(round1, tmp_path)
+    before = counts(cat)
+    for _ in range(2):
+        again = cli(cat, "round", "run")
+        assert again.exit_code == 0
+        assert "waiting for 6 measurement(s)" in again.output
+        assert counts(cat) == before
+    with cat.session() as s:
+        assert s.scalar(select(Campaign.lease_holder)) is None
+
+
+def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library):
+    cat = make_lab(tmp_path, library)
+    assert cli(cat, "round", "run").exit_code == 0
+    skipped = selections(cat, 0)[0][1]
+    assert cli(cat, "skip", skipped, "--reason", "too stiff for the holder").exit_code == 0
+    assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
+    r = cli(cat, "round", "run")
+    assert r.exit_code == 0, r.output
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        assert r1.metrics["n_train"] == 5  # the skipped one is missing from round 1's training
+    picks = selections(cat, 1)
+    assert len(picks) == 7  # 12 for 50%, 5 measured: one more than without the skip
+    assert skipped not in {c for _, c, _, _ in picks}
+
+
+def test_warm_start_continues_from_the_previous_rounds_weights(tmp_path, library):
+    cat = make_lab(tmp_path, library, budgets=(25, 100), steps=5, warm_start=True)
+    drive(cat, library)
+    with cat.session() as s:
+        r1, r2 = (s.scalar(select(Round).where(Round.index == i)) for i in (1, 2))
+        assert (r1.checkpoint.step, r2.checkpoint.step) == (5, 10)  # 5 more steps on round 1's weights
+        assert r2.checkpoint.config["warm_start"] is True and r2.metrics["n_train"] == 24
+        assert r1.checkpoint.path != r2.checkpoint.path
+    assert Path(r1.checkpoint.path, "checkpoints").is_dir()  # round 1's run is left as it was

@@ -1,0 +1,259 @@
+"""Active-learning strategies: a table of scored candidates in, an ordering (with reasons) out.
+
+A strategy is a subclass of `Strategy` that overrides only `compute_score` (higher = measure
+sooner).  The base class does the rest, the same way for every strategy: candidates whose
+score is not finite (NaN, ±inf) go last, in code order, with a reason saying so; equal scores
+are ordered by code, so an ordering never depends on the table's row order; every pick gets
+a rank (1 = measure first) and a one-line reason.
+
+    table = [Candidate("C001", "satin", sigma_brdf=-2.31, sigma_normals=0.04, ...), ...]
+    picks = get_strategy("sigma_brdf").select(table, k=5)
+
+Pure: numpy only, no catalog, no torch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from umat_al.errors import UmatError, UnknownStrategy
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One unmeasured material with its uncertainties (σ_BRDF is a log value; per-map σ are stds)."""
+
+    code: str
+    family: str
+    sigma_brdf: float
+    sigma_normals: float
+    sigma_rough: float
+    sigma_spec: float
+    embedding: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Pick:
+    """A candidate's place in an ordering: rank 1 is measured first."""
+
+    code: str
+    family: str
+    rank: int
+    score: float
+    reason: str
+
+
+def ordinal(n: int) -> str:
+    """1st, 2nd, 3rd, 4th, 11th, 12th, 13th, 21st, …"""
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def _num(x: float) -> str:
+    """A value as people read it (2 decimals, or 2 significant digits if tiny), a real minus sign."""
+    text = f"{x:.2f}" if x == 0 or abs(x) >= 0.01 else f"{x:.2g}"
+    return text.replace("-", "\u2212")
+
+
+def _column(table: Sequence[Candidate], name: str) -> np.ndarray:
+    return np.array([getattr(c, name) for c in table], dtype=np.float64)
+
+
+class Strategy:
+    """Scores in, ordering out.  Subclasses set `name`, `label` and override `compute_score`."""
+
+    name: ClassVar[str]
+    #: How the score is named in reasons ("σ_BRDF", "random draw").
+    label: ClassVar[str]
+    #: The candidate column the score is read from (None: the score is computed otherwise).
+    column: ClassVar[str | None] = None
+
+    def __init__(self, *, seed: int = 0) -> None:
+        self.seed = seed
+
+    def compute_score(self, table: Sequence[Candidate]) -> np.ndarray:
+        """One score per candidate (float64, shape (N,)); higher means measure sooner."""
+        assert self.column is not None, f"{type(self).__name__} must override compute_score"
+        return _column(table, self.column)
+
+    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
+        """The one-line reason for a finite-scored candidate ranked `place` of `n`."""
+        return f"{self.label} {_num(score)}, {ordinal(place)} highest of {n} unmeasured"
+
+    def rank(self, table: Sequence[Candidate]) -> list[Pick]:
+        """Every candidate, best first."""
+        codes = [c.code for c in table]
+        dupes = sorted(code for code, n in Counter(codes).items() if n > 1)
+        if dupes:
+            raise UmatError(f"strategy {self.name}: candidate codes must be unique; repeated: {dupes}")
+        if not table:
+            return []
+        scores = np.asarray(self.compute_score(table), dtype=np.float64)
+        if scores.shape != (len(table),):
+            raise UmatError(f"strategy {self.name}: compute_score gave shape {scores.shape} "
+                            f"for {len(table)} candidates")
+        finite = np.isfinite(scores)
+        # Best first; ties (and the non-finite tail) in code order.
+        order = sorted(range(len(table)),
+                       key=lambda i: (not finite[i], -scores[i] if finite[i] else 0.0, table[i].code))
+        n, n_finite = len(table), int(finite.sum())
+        picks: list[Pick] = []
+        for place, i in enumerate(order, start=1):
+            c, s = table[i], float(scores[i])
+            if finite[i]:
+                reason = self.explain(c, s, place, n)
+                ties = int((scores[finite] == s).sum()) - 1
+                if ties:
+                    reason += f" (tied with {ties} other{'s' if ties > 1 else ''}; ties go by code)"
+            else:
+                reason = (f"{self.label} is {'NaN' if math.isnan(s) else s} (not finite): ranked "
+                          f"after the {n_finite} scored candidates")
+            picks.append(Pick(c.code, c.family, place, s, reason))
+        return picks
+
+    def select(self, table: Sequence[Candidate], k: int) -> list[Pick]:
+        """The first `k` of `rank(table)`; k larger than the table is an error."""
+        if k < 0:
+            raise UmatError(f"cannot select {k} materials: k must be >= 0")
+        if k > len(table):
+            raise UmatError(f"cannot select {k} materials: only {len(table)} unmeasured candidates")
+        return self.rank(table)[:k]
+
+
+class SigmaBrdf(Strategy):
+    """The paper's method: highest σ_BRDF (uncertainty in render space) first."""
+
+    name, label, column = "sigma_brdf", "\u03c3_BRDF", "sigma_brdf"
+
+
+class SigmaNormals(Strategy):
+    """Baseline: highest mean per-pixel σ of the normal map first."""
+
+    name, label, column = "sigma_normals", "\u03c3_normals", "sigma_normals"
+
+
+class SigmaRough(Strategy):
+    """Baseline: highest mean per-pixel σ of the roughness map first."""
+
+    name, label, column = "sigma_rough", "\u03c3_rough", "sigma_rough"
+
+
+class SigmaSpec(Strategy):
+    """Baseline: highest mean per-pixel σ of the specular map first."""
+
+    name, label, column = "sigma_spec", "\u03c3_spec", "sigma_spec"
+
+
+class Random(Strategy):
+    """Baseline: a seeded random order (the same seed and codes give the same order)."""
+
+    name, label = "random", "random draw"
+
+    def compute_score(self, table: Sequence[Candidate]) -> np.ndarray:
+        # Draw per code, in code order, so the result does not depend on the table's row order.
+        codes = sorted(c.code for c in table)
+        draws = np.random.default_rng(self.seed).random(len(codes))
+        by_code = dict(zip(codes, draws))
+        return np.array([by_code[c.code] for c in table])
+
+    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
+        return f"random draw (seed {self.seed}), {ordinal(place)} of {n} unmeasured"
+
+
+class SigmaBrdfDiverse(Strategy):
+    """σ_BRDF with diminishing returns per family, so one batch is not spent on one family.
+
+    score_i = σ_BRDF_i − penalty · s · m_i, where m_i is how many candidates of the same family
+    have a higher σ_BRDF and s is the spread (std) of the finite σ_BRDF values (1 if they are all
+    equal).  Taking the top k of this score is the same as greedily picking the highest σ_BRDF
+    with each further pick from an already-picked family costing `penalty` spreads: the most
+    uncertain family still gets several picks when it stands far above the rest.
+    """
+
+    name, label = "sigma_brdf_diverse", "\u03c3_BRDF"
+
+    def __init__(self, *, seed: int = 0, penalty: float = 1.0) -> None:
+        super().__init__(seed=seed)
+        if not penalty >= 0:
+            raise UmatError(f"sigma_brdf_diverse: penalty {penalty} must be >= 0")
+        self.penalty = penalty
+        self._explained: dict[str, tuple[float, int]] = {}
+
+    def compute_score(self, table: Sequence[Candidate]) -> np.ndarray:
+        sigma = _column(table, "sigma_brdf")
+        finite = np.isfinite(sigma)
+        spread = float(sigma[finite].std()) if finite.sum() > 1 else 0.0
+        spread = spread if spread > 0 else 1.0
+        score = np.full(len(table), np.nan)
+        self._explained = {}
+        by_family: dict[str, list[int]] = {}
+        for i, c in enumerate(table):
+            if finite[i]:
+                by_family.setdefault(c.family, []).append(i)
+        for members in by_family.values():
+            members.sort(key=lambda i: (-sigma[i], table[i].code))
+            for m, i in enumerate(members):
+                score[i] = sigma[i] - self.penalty * spread * m
+                self._explained[table[i].code] = (float(sigma[i]), m)
+        return score
+
+    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
+        sigma, m = self._explained[candidate.code]
+        head = f"\u03c3_BRDF {_num(sigma)}, {ordinal(place)} of {n} unmeasured after family spreading"
+        if m == 0:
+            return f"{head}; most uncertain {candidate.family}"
+        return f"{head}; {ordinal(m + 1)} {candidate.family} (−{self.penalty * m:g} spreads)"
+
+
+STRATEGIES: dict[str, type[Strategy]] = {
+    cls.name: cls for cls in (SigmaBrdf, Random, SigmaNormals, SigmaRough, SigmaSpec, SigmaBrdfDiverse)
+}
+
+
+def get_strategy(name: str, *, seed: int = 0) -> Strategy:
+    """The strategy registered as `name`; UnknownStrategy (listing the known ones) otherwise."""
+    cls = STRATEGIES.get(name)
+    if cls is None:
+        raise UnknownStrategy(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
+    return cls(seed=seed)
+
+
+def stratified_random(table: Sequence[Candidate], k: int, *, seed: int,
+                      have: Mapping[str, int] | None = None,
+                      sizes: Mapping[str, int] | None = None) -> list[Pick]:
+    """A seeded random pick of `k` candidates, spread over families in proportion to their size.
+
+    `have` counts the materials per family that are already measured (they count towards the
+    family's share); `sizes` is each family's pool size (default: its candidates plus `have`).
+    Each pick goes to the family with the smallest measured fraction (ties in a seeded family
+    order), and within a family candidates come in a seeded random order.  Used for the cold
+    start of a campaign, before any model exists.
+    """
+    if k < 0 or k > len(table):
+        raise UmatError(f"cannot pick {k} of {len(table)} candidates at random")
+    rng = np.random.default_rng(seed)
+    have = Counter(dict(have or {}))
+    queues: dict[str, list[Candidate]] = {}
+    for c in sorted(table, key=lambda c: c.code):
+        queues.setdefault(c.family, []).append(c)
+    for family in sorted(queues):
+        members = queues[family]
+        queues[family] = [members[i] for i in rng.permutation(len(members))]
+    size = {f: (sizes or {}).get(f, len(q) + have[f]) for f, q in queues.items()}
+    tiebreak = {f: i for i, f in enumerate(sorted(queues)[j] for j in rng.permutation(len(queues)))}
+    picks: list[Pick] = []
+    for rank in range(1, k + 1):
+        family = min((f for f, q in queues.items() if q),
+                     key=lambda f: (have[f] / max(size[f], 1), tiebreak[f]))
+        c = queues[family].pop(0)
+        have[family] += 1
+        picks.append(Pick(c.code, c.family, rank, 0.0,
+                          f"cold start: seeded random pick (seed {seed}) stratified by family, "
+                          f"{ordinal(have[family])} of {size[family]} {family}"))
+    return picks
