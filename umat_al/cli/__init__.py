@@ -14,7 +14,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-from umat_al.cli import catalog_cmds, model_cmds, round_cmds, scanner_cmds, synth_cmds  # noqa: E402,F401
+from umat_al.cli import catalog_cmds, model_cmds, report_cmds, round_cmds, scanner_cmds, synth_cmds  # noqa: E402,F401
 
 
 def main() -> None:

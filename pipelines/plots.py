@@ -1,0 +1,207 @@
+"""The reports' figures: matplotlib, drawn off-screen, returned as `data:image/png;base64,…` URIs.
+
+Every function takes plain data (lists of dicts, floats) and returns a URI that an <img> tag
+embeds, so a report is one self-contained file.  No pyplot (no global state), no timestamps in
+the PNG: the same data gives the same bytes, so writing a report twice gives the same file.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+from collections.abc import Mapping, Sequence
+
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+#: Metrics on the test split, in the order the reports show them: key -> (label, lower_is_better).
+METRICS: dict[str, tuple[str, bool]] = {
+    "l_brdf": ("L_BRDF (Eq. 3)", True),
+    "angular_deg": ("normals: angular error (°)", True),
+    "rough_l1": ("roughness: L1", True),
+    "spec_l1": ("specular: L1", True),
+    "rough_rho": ("roughness: Pearson ρ", False),
+    "spec_rho": ("specular: Pearson ρ", False),
+    "artifact_rate": ("artifact rate (fraction of maps)", True),
+    "pearson_sigma_lbrdf": ("Pearson r (σ_BRDF, L_BRDF)", False),
+}
+
+_DPI = 100
+_PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+            "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#637939", "#8c6d31", "#843c39",
+            "#7b4173", "#3182bd"]
+#: The paper's 14 families, so each keeps its colour in every plot of every report.
+_FAMILY_ORDER = ["crepe", "jacquard", "pile", "plain", "satin", "twill", "fleece", "french_terry",
+                 "interlock", "jersey", "milano", "pique", "rib", "leather"]
+
+
+def family_color(family: str, known: Sequence[str] = ()) -> str:
+    """A fixed colour per family (the paper's 14 first, then others in the order given)."""
+    order = _FAMILY_ORDER + [f for f in sorted(known) if f not in _FAMILY_ORDER]
+    i = order.index(family) if family in order else len(order) + sum(map(ord, family))
+    return _PALETTE[i % len(_PALETTE)]
+
+
+def strategy_color(i: int) -> str:
+    return _PALETTE[i % len(_PALETTE)]
+
+
+def _figure(width: float, height: float, *, layout: str | None = "constrained") -> Figure:
+    return Figure(figsize=(width, height), dpi=_DPI, layout=layout)
+
+
+def _uri(fig: Figure) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_DPI, metadata={"Software": None})
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def png_uri(data: bytes) -> str:
+    """An already-encoded PNG (a thumbnail) as a data URI."""
+    return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(float(v))
+
+
+def budget_curves(series: Mapping[str, Sequence[Mapping]], *, metrics: Sequence[str] = tuple(METRICS),
+                  highlight: str | None = None, marker_budget: float | None = None) -> str:
+    """Small multiples: each test metric against budget (%), one line per series (strategy).
+
+    series: name -> [{"budget": pct, "n_train": int, "test": {metric: value}}] in budget order.
+    """
+    shown = [m for m in metrics
+             if any(_finite(p.get("test", {}).get(m)) for pts in series.values() for p in pts)]
+    cols = 3 if len(shown) > 4 else max(1, min(2, len(shown)))
+    rows = max(1, math.ceil(len(shown) / cols))
+    height = 2.9 * rows + 0.5
+    fig = _figure(4.0 * cols, height, layout=None)  # a fixed grid: constrained layout costs 2x here
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.45 / height + 0.02, top=1 - 0.75 / height,
+                        wspace=0.28, hspace=0.55 if rows > 1 else 0.3)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, m in zip(axes, shown):
+        label, lower = METRICS.get(m, (m, True))
+        for i, (name, pts) in enumerate(series.items()):
+            xs = [p["budget"] for p in pts if _finite(p.get("test", {}).get(m))]
+            ys = [p["test"][m] for p in pts if _finite(p.get("test", {}).get(m))]
+            bold = highlight is None or name == highlight
+            ax.plot(xs, ys, marker="o", ms=4 if bold else 3, lw=2.2 if bold else 1.2,
+                    alpha=1.0 if bold else 0.75, color=strategy_color(i), label=name,
+                    zorder=3 if name == highlight else 2)
+        if marker_budget is not None:
+            ax.axvline(marker_budget, color="#999", lw=0.8, ls=":")
+        ax.set_title(f"{label} ({'lower' if lower else 'higher'} is better)", fontsize=9)
+        ax.set_xlabel("budget (% of pool measured)", fontsize=8)
+        ax.set_xlim(0, 105)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.tick_params(labelsize=8)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(shown):]:
+        ax.set_visible(False)
+    if shown:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=min(6, len(labels)), fontsize=9,
+                   frameon=False)
+    return _uri(fig)
+
+
+def sigma_vs_error(points: Sequence[Mapping], *, r: float | None) -> str:
+    """Scatter of σ_BRDF against L_BRDF over the test materials, coloured by family."""
+    fig = _figure(6.0, 4.2)
+    ax = fig.subplots()
+    families = sorted({p["family"] for p in points})
+    for fam in families:
+        pts = [p for p in points if p["family"] == fam and _finite(p.get("sigma_brdf"))
+               and _finite(p.get("l_brdf"))]
+        ax.scatter([p["sigma_brdf"] for p in pts], [p["l_brdf"] for p in pts], s=22,
+                   color=family_color(fam, families), label=fam, edgecolors="white", linewidths=0.4)
+    title = "test materials: uncertainty against error"
+    if r is not None and math.isfinite(r):
+        title += f"  (Pearson r = {r:.3f})"
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("σ_BRDF (log, Eq. 2)", fontsize=9)
+    ax.xaxis.set_major_locator(MaxNLocator(6))
+    ax.set_ylabel("L_BRDF (Eq. 3)", fontsize=9)
+    ax.grid(alpha=0.3)
+    if families:
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+    return _uri(fig)
+
+
+def family_bars(rows: Sequence[Mapping]) -> str:
+    """Per family (one row each): mean L_BRDF, mean angular error and mean σ_BRDF, as bars.
+
+    rows: [{"family", "n", "l_brdf", "angular_deg", "sigma_brdf"}] over the test split.
+    """
+    panels = [("l_brdf", "mean L_BRDF"), ("angular_deg", "mean angular error (°)"),
+              ("sigma_brdf", "mean σ_BRDF (log)")]
+    fig = _figure(12.0, 1.2 + 0.28 * max(3, len(rows)))
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True).ravel()
+    names = [r["family"] for r in rows]
+    ys = list(range(len(rows)))[::-1]  # first family on top
+    for ax, (key, label) in zip(axes, panels):
+        vals = [float(r[key]) if _finite(r.get(key)) else math.nan for r in rows]
+        base = 0.0
+        if key == "sigma_brdf" and any(_finite(v) for v in vals):
+            # log σ is negative: bars grow from just left of the lowest family, so differences show
+            lo = min(v for v in vals if _finite(v))
+            hi = max(v for v in vals if _finite(v))
+            base = lo - (0.15 * (hi - lo) if hi > lo else 0.5)
+            ax.set_xlim(base, hi + (0.05 * (hi - lo) if hi > lo else 0.1))
+        ax.barh(ys, [v - base for v in vals], left=base, height=0.7,
+                color=[family_color(n, names) for n in names])
+        ax.set_title(label, fontsize=9)
+        ax.tick_params(labelsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(ys, [f"{n} ({r['n']})" for n, r in zip(names, rows)], fontsize=8)
+    return _uri(fig)
+
+
+def embedding_map(points: Sequence[Mapping], *, method: str = "pca") -> str:
+    """The pool (and test split) in the model's feature space, by family; picks ringed in black."""
+    fig = _figure(8.0, 5.4)
+    ax = fig.subplots()
+    families = sorted({p["family"] for p in points})
+    for fam in families:
+        pts = [p for p in points if p["family"] == fam]
+        pool = [p for p in pts if p.get("split", "pool") == "pool"]
+        test = [p for p in pts if p.get("split") == "test"]
+        ax.scatter([p["x"] for p in pool], [p["y"] for p in pool], s=18,
+                   color=family_color(fam, families), label=fam, alpha=0.85)
+        if test:
+            ax.scatter([p["x"] for p in test], [p["y"] for p in test], s=18, marker="^",
+                       color=family_color(fam, families), alpha=0.85)
+    picked = [p for p in points if p.get("picked")]
+    if picked:
+        ax.scatter([p["x"] for p in picked], [p["y"] for p in picked], s=90, facecolors="none",
+                   edgecolors="black", linewidths=1.4, label="picked this round")
+    ax.set_title(f"materials in the model's feature space ({method.upper()} of bottleneck embeddings;"
+                 " ▲ = test split)", fontsize=9)
+    ax.set_xlabel("component 1", fontsize=8)
+    ax.set_ylabel("component 2", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.25)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+    return _uri(fig)
+
+
+def training_curve(curve: Sequence[Mapping]) -> str:
+    """Every loss recorded in the training curve against the step."""
+    keys = sorted({k for row in curve for k, v in row.items() if k != "step" and _finite(v)})
+    fig = _figure(8.0, 3.4)
+    ax = fig.subplots()
+    for i, k in enumerate(keys):
+        pts = [(row["step"], row[k]) for row in curve if _finite(row.get(k))]
+        ax.plot([s for s, _ in pts], [v for _, v in pts], lw=1.4, color=strategy_color(i), label=k)
+    values = [row[k] for row in curve for k in keys if _finite(row.get(k))]
+    if values and min(values) > 0:
+        ax.set_yscale("log")  # the terms differ by orders of magnitude
+    ax.set_xlabel("training step", fontsize=9)
+    ax.set_ylabel("loss" + (" (log scale)" if values and min(values) > 0 else ""), fontsize=9)
+    ax.set_title("training curve", fontsize=10)
+    ax.grid(alpha=0.3)
+    if keys:
+        ax.legend(fontsize=8, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    return _uri(fig)

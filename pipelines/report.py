@@ -1,0 +1,334 @@
+"""The round report: what a lab manager reads after each round (report.html + report.json).
+
+`write_round_report(cat, round_id)` gathers, from the catalog, the round's metrics on the test
+split, the campaign's earlier rounds (and the other campaigns on the same catalog, one line per
+strategy), the picks with their thumbnails, the pool's feature-space map, the training curve,
+timings and the model's identity; it writes both files atomically into
+`runs_dir(cat)/<campaign>/round-<index>/`.  Pieces that are absent (a round still training, the
+final round that picks nothing) are said so in words, never left blank.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from jinja2 import Environment, FileSystemLoader, StrictUndefined
+from sqlalchemy import func, select
+
+from catalog.db import Catalog
+from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
+from pipelines import plots
+from pipelines.campaigns import get_campaign, pool
+from pipelines.rounds import COLD_START, next_budget
+from pipelines.workspace import round_dir, runs_dir
+from umat_al.errors import UmatError
+
+TEMPLATES = Path(__file__).parent / "templates"
+
+
+class ReportUnavailable(UmatError):
+    """There is no round (with metrics) to report on for the campaign/round asked for."""
+
+
+# --- formatting (one place, so the HTML and the tests agree) -----------------------------------
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """A number as the reports print it: 4 significant digits; '—' for missing or non-finite."""
+    if isinstance(value, bool) or value is None:
+        return "—"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float) and math.isfinite(value):
+        return f"{value:.{digits}g}"
+    return "—"
+
+
+def pct_change(new: float | None, old: float | None) -> float | None:
+    if new is None or old is None or not (math.isfinite(new) and math.isfinite(old)) or old == 0:
+        return None
+    return (new - old) / abs(old)
+
+
+def fmt_pct_change(change: float | None) -> str:
+    if change is None:
+        return "—"
+    text = f"{change * 100:+.0f}%"
+    return text.replace("-", "−")
+
+
+# --- writing files -----------------------------------------------------------------------------
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temp file in the same folder and os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def render(template: str, **context: Any) -> str:
+    env = Environment(loader=FileSystemLoader(TEMPLATES), autoescape=True, undefined=StrictUndefined,
+                      trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
+    env.filters["num"] = fmt
+    env.filters["change"] = fmt_pct_change
+    return env.get_template(template).render(**context)
+
+
+# --- finding a round ---------------------------------------------------------------------------
+
+def find_round(cat: Catalog, *, campaign: str | None = None, index: int | None = None) -> int:
+    """The id of the round to report: that campaign's round `index`, else its latest with metrics.
+
+    Without `campaign`, the catalog must hold exactly one campaign.
+    """
+    with cat.session() as s:
+        camp = get_campaign(s, campaign)
+        campaign = camp.name
+        rounds = list(s.scalars(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index)))
+        if index is not None:
+            for r in rounds:
+                if r.index == index:
+                    return r.id
+            have = ", ".join(str(r.index) for r in rounds) or "none yet"
+            raise ReportUnavailable(f"campaign {campaign!r} has no round {index} (rounds: {have})")
+        with_metrics = [r for r in rounds if r.metrics]
+        if not with_metrics:
+            raise ReportUnavailable(
+                f"campaign {campaign!r} has no evaluated round yet"
+                + (f" (round {rounds[-1].index} is {rounds[-1].state})" if rounds else "")
+                + "; run `umat-al round run` first, or pass --round N")
+        return with_metrics[-1].id
+
+
+# --- gathering ---------------------------------------------------------------------------------
+
+def _history(s, campaign_id: int) -> dict[str, list[dict]]:
+    """Every campaign's evaluated rounds on this catalog (this one first): label -> points by budget."""
+    series: dict[str, list[dict]] = {}
+    campaigns = list(s.scalars(select(Campaign).order_by(Campaign.id != campaign_id, Campaign.name)))
+    for camp in campaigns:
+        pts = [{"index": r.index, "budget": r.budget, "n_train": (r.metrics or {}).get("n_train"),
+                "test": dict((r.metrics or {}).get("test", {}))}
+               for r in s.scalars(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index))
+               if r.metrics]
+        if pts:
+            series[series_label(camp)] = pts
+    return series
+
+
+def series_label(camp: Campaign) -> str:
+    """How a campaign's line is named: its name, with its strategy unless the name says it."""
+    return camp.name if camp.strategy in camp.name else f"{camp.name} ({camp.strategy})"
+
+
+def _by_family(per_material: list[dict]) -> list[dict]:
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for row in per_material:
+        groups[row.get("family", "?")].append(row)
+    out = []
+    for fam in sorted(groups):
+        rows = groups[fam]
+        entry: dict[str, Any] = {"family": fam, "n": len(rows)}
+        for key in ("l_brdf", "angular_deg", "rough_l1", "spec_l1", "sigma_brdf"):
+            vals = [r[key] for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+            entry[key] = statistics.fmean(vals) if vals else None
+        out.append(entry)
+    return out
+
+
+def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
+    scores: dict[int, Score] = {}
+    q = (select(Score, Scan.material_id).join(Scan, Score.scan_id == Scan.id)
+         .where(Score.round_id == rnd.id))
+    for score, material_id in s.execute(q):
+        if material_id not in scores or score.sigma_brdf > scores[material_id].sigma_brdf:
+            scores[material_id] = score
+    q = (select(Selection, Material.code, Family.name).join(Material, Selection.material_id == Material.id)
+         .join(Family, Material.family_id == Family.id).where(Selection.round_id == rnd.id)
+         .order_by(Selection.rank))
+    picks = []
+    for sel, code, family in s.execute(q):
+        sc = scores.get(sel.material_id)
+        thumb = thumbs / f"{code}.png"
+        picks.append({"rank": sel.rank, "code": code, "family": family, "score": sel.score,
+                      "reason": sel.reason, "status": sel.status, "status_reason": sel.status_reason,
+                      "sigma_brdf": sc.sigma_brdf if sc else None,
+                      "sigma_normals": sc.sigma_normals if sc else None,
+                      "sigma_rough": sc.sigma_rough if sc else None,
+                      "sigma_spec": sc.sigma_spec if sc else None,
+                      "thumbnail": f"thumbs/{code}.png" if thumb.is_file() else None})
+    return picks
+
+
+def _score_summary(s, round_id: int) -> dict | None:
+    vals = list(s.scalars(select(Score.sigma_brdf).where(Score.round_id == round_id)))
+    vals = [v for v in vals if math.isfinite(v)]
+    if not vals:
+        return None
+    return {"n_scored": len(vals), "sigma_brdf_mean": statistics.fmean(vals),
+            "sigma_brdf_median": statistics.median(vals), "sigma_brdf_min": min(vals),
+            "sigma_brdf_max": max(vals)}
+
+
+def _counts(s, camp: Campaign) -> dict[str, int]:
+    """The pool as this campaign sees it now (its labels may be the catalog's or only its own)."""
+    p = pool(s, camp)
+    test = select(func.count(Material.id)).where(Material.split == "test")
+    measured = test.where(select(Measurement.id).where(Measurement.material_id == Material.id).exists())
+    return {"pool": p.size, "pool_labeled": len(p.labeled), "pool_requested": len(p.requested),
+            "test": int(s.scalar(test) or 0), "test_measured": int(s.scalar(measured) or 0)}
+
+
+def _summary(d: dict) -> str:
+    c, r, m = d["campaign"], d["round"], d["metrics"]
+    head = f"Round {r['index']} of campaign {c['name']} (strategy {c['strategy']})"
+    if d["cold_start"]:
+        picked = (f"picked {len(d['picks'])} materials at random, stratified by family, to reach "
+                  f"{fmt(d['next_budget'])}% of the pool") if d["picks"] else f"nothing picked yet (state: {r['state']})"
+        return f"{head}: cold start, too few measured materials to train a model; {picked}."
+    if not m:
+        state = r["state"] + (f": {r['error']}" if r.get("error") else "")
+        return f"{head}: not evaluated yet (state: {state})."
+    test = m.get("test", {})
+    parts = [f"trained on {fmt(m.get('n_train'))} materials ({fmt(r['budget'])}% of the pool)"]
+    n_test = len(m.get("per_material", [])) or d["counts"]["test_measured"]
+    lb = f"L_BRDF on {n_test} test materials {fmt(test.get('l_brdf'))}"
+    if d["previous"] is not None:
+        lb += f" ({fmt_pct_change(d['previous']['l_brdf_change'])} vs round {d['previous']['index']})"
+    parts.append(lb)
+    if test.get("angular_deg") is not None:
+        parts.append(f"normals off by {fmt(test.get('angular_deg'), 3)}° on average")
+    if d["picks"]:
+        parts.append(f"picked {len(d['picks'])} for measurement"
+                     + (f" (to reach {fmt(d['next_budget'])}%)" if d["next_budget"] is not None else ""))
+    elif d["next_budget"] is None:
+        parts.append("final budget: nothing to pick")
+    else:
+        parts.append(f"nothing picked yet (state: {r['state']})")
+    return f"{head}: " + "; ".join(parts) + "."
+
+
+def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
+    """Everything the report shows, as JSON-ready data (report.json holds exactly this)."""
+    with cat.session() as s:
+        rnd = s.get(Round, round_id)
+        if rnd is None:
+            raise ReportUnavailable(f"no round with id {round_id} in {cat.url}")
+        camp = rnd.campaign
+        folder = round_dir(cat, camp.name, rnd.index)
+        metrics = dict(rnd.metrics or {})
+        earlier = [r for r in camp.rounds if r.index < rnd.index and r.metrics]
+        prev = earlier[-1] if earlier else None
+        picks = _picks(s, rnd, folder / "thumbs")
+        picked = {p["code"] for p in picks}
+        embedding = metrics.get("embedding") or None
+        if embedding:
+            embedding = {**embedding, "points": [
+                {**p, "picked": (p["code"] in picked) if picks else bool(p.get("picked"))}
+                for p in embedding.get("points", [])]}
+        ckpt = rnd.checkpoint
+        model = dict(metrics.get("model") or {})
+        if ckpt is not None:
+            model.setdefault("checkpoint", ckpt.path)
+            model.setdefault("sha256", ckpt.sha256)
+            model.setdefault("preset", ckpt.preset)
+            model.setdefault("steps", ckpt.step)
+        timings = dict(rnd.timings or {})
+        data: dict[str, Any] = {
+            "campaign": {"name": camp.name, "label": series_label(camp), "strategy": camp.strategy,
+                         "budgets": list(camp.budgets), "labels": (camp.settings or {}).get("labels", "catalog"),
+                         "preset": camp.preset, "steps": camp.steps, "seed": camp.seed,
+                         "warm_start": camp.warm_start},
+            "round": {"id": rnd.id, "index": rnd.index, "budget": rnd.budget, "strategy": rnd.strategy,
+                      "state": rnd.state, "error": rnd.error,
+                      "started_at": rnd.started_at.isoformat() if rnd.started_at else None,
+                      "finished_at": rnd.finished_at.isoformat() if rnd.finished_at else None,
+                      "rounds_in_campaign": len(camp.rounds)},
+            "counts": _counts(s, camp),
+            "metrics": {"n_train": metrics.get("n_train"), "test": dict(metrics.get("test") or {}),
+                        "per_material": list(metrics.get("per_material") or [])} if metrics else None,
+            "previous": None,
+            "by_family": _by_family(list(metrics.get("per_material") or [])),
+            "history": _history(s, camp.id),
+            "cold_start": rnd.strategy == COLD_START,
+            "next_budget": next_budget(camp, rnd),
+            "picks": picks,
+            "scores": _score_summary(s, rnd.id),
+            "embedding": embedding,
+            "train_curve": list(metrics.get("train_curve") or []),
+            "timings": timings,
+            "total_s": sum(v for v in timings.values() if isinstance(v, (int, float))) if timings else None,
+            "model": model or None,
+        }
+        if prev is not None:
+            ptest = (prev.metrics or {}).get("test", {})
+            data["previous"] = {
+                "index": prev.index, "budget": prev.budget, "test": dict(ptest),
+                "l_brdf_change": pct_change(data["metrics"]["test"].get("l_brdf") if data["metrics"] else None,
+                                            ptest.get("l_brdf"))}
+    data["summary"] = _summary(data)
+    return data
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+def _figures(d: dict) -> dict[str, str | None]:
+    m = d["metrics"]
+    per = m["per_material"] if m else []
+    label = d["campaign"]["label"]
+    return {
+        "budget": plots.budget_curves(d["history"], highlight=label, marker_budget=d["round"]["budget"])
+        if d["history"] else None,
+        "sigma_vs_error": plots.sigma_vs_error(per, r=(m["test"].get("pearson_sigma_lbrdf") if m else None))
+        if any(p.get("sigma_brdf") is not None for p in per) else None,
+        "families": plots.family_bars(d["by_family"]) if d["by_family"] else None,
+        "embedding": plots.embedding_map(d["embedding"]["points"], method=d["embedding"].get("method", "pca"))
+        if d["embedding"] and d["embedding"].get("points") else None,
+        "train_curve": plots.training_curve(d["train_curve"]) if d["train_curve"] else None,
+    }
+
+
+def _thumbs(folder: Path, picks: list[dict]) -> dict[str, str]:
+    return {p["code"]: plots.png_uri((folder / p["thumbnail"]).read_bytes())
+            for p in picks if p["thumbnail"]}
+
+
+def write_round_report(cat: Catalog, round_id: int) -> Path:
+    """Write report.html and report.json for the round; return the HTML's path."""
+    data = round_report_data(cat, round_id)
+    folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
+    html = render("round_report.html", d=data, fig=_figures(data), thumbs=_thumbs(folder, data["picks"]),
+                  metric_labels=plots.METRICS)
+    write_atomic(folder / "report.json", dump_json(data))
+    write_atomic(folder / "report.html", html.encode())
+    return folder / "report.html"
+
+
+def _clean(o: Any) -> Any:
+    """NaN/Inf become null (JSON has no NaN); containers are walked."""
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def dump_json(data: Any) -> bytes:
+    """The reports' JSON: strict (no NaN), UTF-8, indented, newline-terminated."""
+    return (json.dumps(_clean(data), indent=2, ensure_ascii=False, allow_nan=False) + "\n").encode()

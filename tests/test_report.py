@@ -1,0 +1,377 @@
+"""The round report: sections, JSON keys, numbers from the catalog, idempotence, degraded rounds,
+and the `umat-al report` command.  The catalog is written row by row, as the rounds pipeline
+writes it (contract: Round.metrics / Round.timings, Selection rank/score/reason)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from catalog.db import Catalog
+from catalog.models import (Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score,
+                            Selection)
+from pipelines.campaigns import UnknownCampaign
+from pipelines.report import ReportUnavailable, find_round, write_round_report
+from pipelines.workspace import round_dir
+from umat_al.cli import app
+
+FAMILIES = ("plain", "jersey", "leather")
+POOL = [f"P{i:02d}" for i in range(1, 13)]
+TEST = [f"T{i:02d}" for i in range(1, 7)]
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _metrics(rng: random.Random, *, n_train: int, budget: float, level: float, picked: set[str],
+             families: dict[str, str]) -> dict:
+    per = [{"code": c, "family": families[c], "l_brdf": level * (0.8 + 0.4 * rng.random()),
+            "angular_deg": 30 * level * (0.8 + 0.4 * rng.random()), "rough_l1": 0.2 * rng.random(),
+            "spec_l1": 0.1 * rng.random(), "sigma_brdf": -6 + level + 0.3 * rng.random()} for c in TEST]
+    points = [{"code": c, "family": families[c], "x": rng.gauss(FAMILIES.index(families[c]), 0.3),
+               "y": rng.gauss(0, 0.5), "picked": c in picked, "split": "test" if c in TEST else "pool"}
+              for c in POOL + TEST]
+    return {"n_train": n_train, "budget": budget,
+            "test": {"l_brdf": float(np.mean([p["l_brdf"] for p in per])),
+                     "angular_deg": float(np.mean([p["angular_deg"] for p in per])),
+                     "rough_l1": 0.1 * level, "rough_rho": 0.5 + 0.1 * rng.random(), "spec_l1": 0.05 * level,
+                     "spec_rho": 0.4 + 0.1 * rng.random(), "artifact_rate": 0.1,
+                     "pearson_sigma_lbrdf": 0.3 + 0.2 * rng.random()},
+            "per_material": per,
+            "embedding": {"method": "pca", "points": points},
+            "train_curve": [{"step": s, "loss_g": 1.0 / (1 + s), "loss_d": 0.7 - 0.001 * s} for s in range(0, 50, 5)],
+            "model": {"preset": "tiny", "params": 123456, "checkpoint": "model/last.safetensors",
+                      "sha256": _sha(f"ckpt{budget}"), "steps": 50}}
+
+
+def _thumb(path: Path, seed: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    Image.fromarray((rng.random((32, 64, 3)) * 255).astype(np.uint8)).save(path)
+
+
+def build_lab(cat: Catalog, *, second_campaign: bool = True) -> dict[str, int]:
+    """Campaign `lab` (sigma_brdf, budgets 20/50/100): round 0 done with 2 measured picks, round 1
+    awaiting labels with 6 requested picks (thumbnails written), round 2 final (no picks) with
+    metrics.  With `second_campaign`, `base` (random) with two evaluated rounds.
+    Returns round ids by name ("lab0", "lab1", "lab2", "base0", "base1")."""
+    rng = random.Random(7)
+    ids: dict[str, int] = {}
+    with cat.session() as s:
+        fam = {f.name: f for f in s.query(Family).filter(Family.name.in_(FAMILIES))}
+        families = {c: FAMILIES[i % 3] for i, c in enumerate(POOL + TEST)}
+        mats: dict[str, Material] = {}
+        for c in POOL + TEST:
+            m = Material(code=c, family_id=fam[families[c]].id, split="test" if c in TEST else "pool")
+            s.add(m)
+            s.flush()
+            mats[c] = m
+            s.add(Scan(material_id=m.id, sha256=_sha(c), filename=f"{c}.tif", width=64, height=64, channels=3,
+                       bit_depth=16, color_space="linear", ppi=1000.0))
+        for c in TEST + POOL[:6]:
+            s.add(Measurement(material_id=mats[c].id, normals_sha256=_sha(c + "m"), roughness_sha256=_sha(c + "m"),
+                              specular_sha256=_sha(c + "m"), filename=f"{c}.exr", width=64, height=64))
+        s.flush()
+        scans = {sc.material_id: sc for sc in s.query(Scan)}
+
+        camp = Campaign(name="lab", strategy="sigma_brdf", budgets=[20, 50, 100], preset="tiny", steps=50, seed=0)
+        s.add(camp)
+        s.flush()
+        plan = [(0, 20.0, "done", POOL[4:6], "measured", 0.30),
+                (1, 50.0, "awaiting_labels", POOL[6:12], "requested", 0.25),
+                (2, 100.0, "done", [], "requested", 0.20)]
+        for index, budget, state, picks, status, level in plan:
+            rnd = Round(campaign_id=camp.id, index=index, budget=budget, strategy="sigma_brdf", state=state,
+                        metrics=_metrics(rng, n_train=int(budget / 100 * len(POOL)), budget=budget, level=level,
+                                         picked=set(picks), families=families),
+                        timings={"train_s": 12.5 + index, "score_s": 3.25, "select_s": 0.01, "evaluate_s": 1.5})
+            s.add(rnd)
+            s.flush()
+            ck = Checkpoint(campaign_id=camp.id, round_id=rnd.id, path=f"lab/round-{index}/model", preset="tiny",
+                            step=50, sha256=_sha(f"ckpt{budget}"))
+            s.add(ck)
+            s.flush()
+            rnd.checkpoint_id = ck.id
+            for c in POOL[4 + 2 * index:] if index < 2 else []:  # the pool still unmeasured then
+                s.add(Score(round_id=rnd.id, scan_id=scans[mats[c].id].id, sigma_brdf=-5 + rng.random(),
+                            sigma_normals=rng.random(), sigma_rough=rng.random(), sigma_spec=rng.random()))
+            for rank, c in enumerate(picks, start=1):
+                s.add(Selection(round_id=rnd.id, material_id=mats[c].id, rank=rank, score=-4 - 0.1 * rank,
+                                reason=f"σ_BRDF rank {rank} in family {families[c]}", status=status))
+            ids[f"lab{index}"] = rnd.id
+        if second_campaign:
+            base = Campaign(name="base", strategy="random", budgets=[20, 50, 100], preset="tiny", steps=50, seed=0)
+            s.add(base)
+            s.flush()
+            for index, budget, level in ((0, 20.0, 0.31), (1, 50.0, 0.29)):
+                rnd = Round(campaign_id=base.id, index=index, budget=budget, strategy="random", state="done",
+                            metrics=_metrics(rng, n_train=int(budget / 100 * len(POOL)), budget=budget,
+                                             level=level, picked=set(), families=families))
+                s.add(rnd)
+                s.flush()
+                ids[f"base{index}"] = rnd.id
+    for i, c in enumerate(POOL[6:12]):
+        _thumb(round_dir(cat, "lab", 1) / "thumbs" / f"{c}.png", i)
+    return ids
+
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """One catalog whose reports of three rounds are written once, for the tests that only read them."""
+    from catalog.db import init_catalog
+
+    mp = pytest.MonkeyPatch()
+    mp.delenv("UMAT_AL_RUNS", raising=False)
+    root = tmp_path_factory.mktemp("written")
+    cat = init_catalog(str(root / "catalog.db"))
+    ids = build_lab(cat)
+    paths = {name: write_round_report(cat, ids[name]) for name in ("lab1", "lab2", "base1")}
+    yield cat, ids, paths
+    cat.close()
+    mp.undo()
+
+
+@pytest.fixture
+def lab(catalog, monkeypatch):
+    """A catalog of our own, for the tests that change it."""
+    monkeypatch.delenv("UMAT_AL_RUNS", raising=False)
+    return catalog, build_lab(catalog)
+
+
+def _write(cat: Catalog, round_id: int) -> tuple[str, dict]:
+    path = write_round_report(cat, round_id)
+    return path.read_text(), json.loads(path.with_suffix(".json").read_text())
+
+
+def _read(written, name: str) -> tuple[str, dict]:
+    path = written[2][name]
+    return path.read_text(), json.loads(path.with_suffix(".json").read_text())
+
+
+def _round(cat: Catalog, round_id: int) -> Round:
+    with cat.session() as s:
+        return s.get(Round, round_id)
+
+
+SECTIONS = ("summary", "metrics", "budget", "sigma-error", "families", "picks", "embedding", "training",
+            "timings", "model")
+
+
+def test_report_goes_beside_the_database(written):
+    cat, ids, paths = written
+    path = paths["lab1"]
+    assert path == Path(cat.url.removeprefix("sqlite:///")).with_suffix(".runs") / "lab" / "round-1" / "report.html"
+    assert path.with_suffix(".json").is_file()
+    assert not [p for p in path.parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_runs_dir_follows_the_environment(lab, tmp_path, monkeypatch):
+    cat, ids = lab
+    monkeypatch.setenv("UMAT_AL_RUNS", str(tmp_path / "elsewhere"))
+    assert write_round_report(cat, ids["lab0"]) == tmp_path / "elsewhere" / "lab" / "round-0" / "report.html"
+
+
+def test_html_has_every_section_and_is_self_contained(written):
+    cat, ids, _ = written
+    html, _ = _read(written, "lab1")
+    for section in SECTIONS:
+        assert f'id="{section}"' in html, section
+    assert html.count('<img class="plot"') == 5  # budget, σ vs error, families, embedding, training
+    assert html.count('<img class="thumb"') == 6
+    assert not re.search(r'(src|href)="(https?:)?//', html)
+    assert "<script" not in html
+
+
+def test_json_has_the_keys(written):
+    cat, ids, _ = written
+    _, data = _read(written, "lab1")
+    assert {"campaign", "round", "summary", "counts", "metrics", "previous", "by_family", "history",
+            "next_budget", "picks", "scores", "embedding", "train_curve", "timings", "total_s", "model"} <= set(data)
+    assert data["round"]["index"] == 1 and data["campaign"]["name"] == "lab"
+    assert data["next_budget"] == 100
+    assert data["counts"] == {"pool": 12, "pool_labeled": 6, "pool_requested": 6, "test": 6, "test_measured": 6}
+    assert [p["rank"] for p in data["picks"]] == [1, 2, 3, 4, 5, 6]
+    assert {"code", "family", "score", "reason", "status", "sigma_brdf", "thumbnail"} <= set(data["picks"][0])
+    assert [f["family"] for f in data["by_family"]] == ["jersey", "leather", "plain"]
+
+
+def test_numbers_in_the_html_match_the_catalog(written):
+    cat, ids, _ = written
+    html, data = _read(written, "lab1")
+    rnd = _round(cat, ids["lab1"])
+    for key, value in rnd.metrics["test"].items():
+        assert f'data-metric="{key}">{value:.4g}<' in html, key
+    with cat.session() as s:
+        picks = s.query(Selection, Material).join(Material).filter(Selection.round_id == rnd.id).all()
+        assert len(picks) == 6
+        for sel, mat in picks:
+            score = s.query(Score).join(Scan).filter(Score.round_id == rnd.id, Scan.material_id == mat.id).one()
+            row = re.search(rf"<tr><td class=\"num\">{sel.rank}</td><td><b>{mat.code}</b></td>.*?</tr>", html, re.S)
+            assert row, mat.code
+            assert f">{score.sigma_brdf:.4g}<" in row.group(0)
+            assert f">{sel.score:.4g}<" in row.group(0)
+            assert sel.reason in row.group(0)
+    assert f"{rnd.timings['train_s']:.3g} s" in html
+    assert rnd.metrics["model"]["sha256"] in html
+
+
+def test_summary_says_what_happened(written):
+    cat, ids, _ = written
+    html, data = _read(written, "lab1")
+    now, before = (_round(cat, ids[k]).metrics["test"]["l_brdf"] for k in ("lab1", "lab0"))
+    change = f"{(now - before) / before * 100:+.0f}%".replace("-", "−")
+    summary = data["summary"]
+    assert summary.startswith("Round 1 of campaign lab")
+    assert "trained on 6 materials (50% of the pool)" in summary
+    assert f"L_BRDF on 6 test materials {now:.4g} ({change} vs round 0)" in summary
+    assert "picked 6 for measurement (to reach 100%)" in summary
+    assert summary in html
+
+
+def test_writing_twice_gives_the_same_files(written):
+    cat, ids, paths = written
+    path = paths["lab1"]
+    first = path.read_bytes(), path.with_suffix(".json").read_bytes()
+    write_round_report(cat, ids["lab1"])
+    assert (path.read_bytes(), path.with_suffix(".json").read_bytes()) == first
+
+
+def test_final_round_says_nothing_to_pick(written):
+    cat, ids, _ = written
+    html, data = _read(written, "lab2")
+    assert data["picks"] == [] and data["next_budget"] is None
+    assert "Final budget: nothing to pick" in html
+    assert "final budget: nothing to pick" in data["summary"]
+    assert 'id="picks-table"' not in html
+
+
+def test_round_still_training_renders(lab):
+    cat, ids = lab
+    with cat.session() as s:
+        camp = s.query(Campaign).filter_by(name="base").one()
+        rnd = Round(campaign_id=camp.id, index=2, budget=100.0, strategy="random", state="training")
+        s.add(rnd)
+        s.flush()
+        rid = rnd.id
+    html, data = _write(cat, rid)
+    assert data["metrics"] is None and data["picks"] == []
+    assert "not evaluated yet (state: training)" in data["summary"]
+    assert "Not evaluated yet" in html
+    assert '<img class="plot"' in html  # the budget curve of the earlier rounds still shows
+    for section in SECTIONS:
+        assert f'id="{section}"' in html
+
+
+def test_non_finite_metric_is_null_in_json_and_a_dash_in_html(lab):
+    cat, ids = lab
+    with cat.session() as s:
+        rnd = s.get(Round, ids["lab0"])
+        rnd.metrics = {**rnd.metrics, "test": {**rnd.metrics["test"], "pearson_sigma_lbrdf": float("nan")}}
+    html, data = _write(cat, ids["lab0"])
+    assert data["metrics"]["test"]["pearson_sigma_lbrdf"] is None
+    assert 'data-metric="pearson_sigma_lbrdf">—<' in html
+
+
+def test_history_has_one_line_per_campaign(written):
+    cat, ids, _ = written
+    _, data = _read(written, "base1")
+    assert list(data["history"]) == ["base (random)", "lab (sigma_brdf)"]  # this campaign first
+    assert [p["budget"] for p in data["history"]["lab (sigma_brdf)"]] == [20, 50, 100]
+
+
+def test_embedding_rings_this_rounds_picks(written):
+    cat, ids, _ = written
+    _, data = _read(written, "lab1")
+    ringed = {p["code"] for p in data["embedding"]["points"] if p["picked"]}
+    assert ringed == {p["code"] for p in data["picks"]}
+
+
+def test_find_round(written):
+    cat, ids, _ = written
+    assert find_round(cat, campaign="lab") == ids["lab2"]
+    assert find_round(cat, campaign="lab", index=0) == ids["lab0"]
+    with pytest.raises(UnknownCampaign, match=r"2 campaigns \(base, lab\); say which with --campaign"):
+        find_round(cat)
+    with pytest.raises(ReportUnavailable, match=r"has no round 7 \(rounds: 0, 1, 2\)"):
+        find_round(cat, campaign="lab", index=7)
+
+
+def _db(written) -> Path:
+    return Path(written[0].url.removeprefix("sqlite:///"))
+
+
+def cli(*args: str, db: Path):
+    return runner.invoke(app, ["report", *args, "--db", str(db)])
+
+
+def test_cli_prints_the_path(written):
+    cat, ids, _ = written
+    result = cli("--campaign", "lab", "--round", "1", db=_db(written))
+    assert result.exit_code == 0, result.output
+    path = Path(result.output.strip())
+    assert path == round_dir(cat, "lab", 1) / "report.html" and path.is_file()
+
+
+def test_cli_defaults_to_latest_evaluated_round_and_json(written):
+    cat, ids, _ = written
+    result = cli("--campaign", "base", "--json", db=_db(written))
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    assert Path(out["html"]) == round_dir(cat, "base", 1) / "report.html"
+    assert json.loads(Path(out["json"]).read_text())["round"]["index"] == 1
+
+
+def test_cli_unknown_campaign_is_a_clear_error(written):
+    result = cli("--campaign", "nope", db=_db(written))
+    assert result.exit_code == 2
+    assert "no campaign named 'nope' (campaigns: base, lab)" in result.output
+
+
+def test_cli_open_calls_the_browser(written, monkeypatch):
+    cat, ids, _ = written
+    opened = []
+    monkeypatch.setattr("webbrowser.open", lambda url: opened.append(url) or True)
+    result = cli("--campaign", "lab", "--open", db=_db(written))
+    assert result.exit_code == 0, result.output
+    assert opened == [(round_dir(cat, "lab", 2) / "report.html").resolve().as_uri()]
+
+
+def test_cli_without_catalog_fails(tmp_path):
+    result = cli(db=tmp_path / "missing.db")
+    assert result.exit_code != 0
+    assert "umat-al init" in result.output
+
+
+def test_cold_start_round_says_what_it_asked_for(lab):
+    cat, ids = lab
+    with cat.session() as s:
+        camp = Campaign(name="fresh", strategy="sigma_brdf", budgets=[25, 100], preset="tiny", steps=5, seed=0)
+        s.add(camp)
+        s.flush()
+        rnd = Round(campaign_id=camp.id, index=0, budget=25.0, strategy="cold_start", state="awaiting_labels")
+        s.add(rnd)
+        s.flush()
+        mats = {m.code: m.id for m in s.query(Material)}
+        for rank, code in enumerate(("P07", "P08", "P09"), start=1):
+            s.add(Selection(round_id=rnd.id, material_id=mats[code], rank=rank, score=0.0,
+                            reason="cold start: random within its family"))
+        rid = rnd.id
+    html, data = _write(cat, rid)
+    assert data["cold_start"] is True and data["next_budget"] == 25
+    assert data["summary"] == ("Round 0 of campaign fresh (strategy sigma_brdf): cold start, too few measured "
+                               "materials to train a model; picked 3 materials at random, stratified by family, "
+                               "to reach 25% of the pool.")
+    assert "Cold start: too few measured pool materials" in html
+    assert html.count("<tr><td class=\"num\">") == 3  # the three picks

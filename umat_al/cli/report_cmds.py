@@ -1,0 +1,117 @@
+"""Report commands: `umat-al report` (a round's report) and `umat-al experiment` (the paper's)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from umat_al.cli import app
+from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+
+
+@app.command()
+@user_errors
+def report(
+    campaign: Annotated[Optional[str], typer.Option("--campaign", "-c", help="Campaign name (default: the only one).")] = None,
+    round_index: Annotated[Optional[int], typer.Option("--round", "-r", help="Round index (default: the latest evaluated).")] = None,
+    open_it: Annotated[bool, typer.Option("--open", help="Open the report in a web browser.")] = False,
+    as_json: JsonOption = False,
+    db: DbOption = None,
+    store: StoreOption = None,
+) -> None:
+    """(Re)write a round's report (report.html + report.json) and print where it is.
+
+    Example: umat-al report --campaign lab --round 2 --open
+    """
+    from catalog.db import open_catalog
+    from pipelines.report import find_round, write_round_report
+
+    with open_catalog(db, store) as cat:
+        path = write_round_report(cat, find_round(cat, campaign=campaign, index=round_index))
+    if as_json:
+        console.print_json(json.dumps({"html": str(path), "json": str(path.with_suffix(".json"))}))
+    else:
+        console.print(str(path), highlight=False, soft_wrap=True)
+    if open_it:
+        import webbrowser
+
+        if not webbrowser.open(path.resolve().as_uri()):
+            err_console.print("no web browser found; open the file above yourself")
+
+
+def _csv(value: str, what: str) -> list[str]:
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    if not items:
+        raise typer.BadParameter(f"give at least one {what}, comma-separated")
+    return items
+
+
+def _settings(items: list[str]) -> dict:
+    """--set KEY=VALUE (JSON values where they parse) into Campaign.settings; train.KEY nests."""
+    from pipelines.jobs import DEFAULTS
+    from umat_al.errors import UmatError
+
+    out: dict = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq:
+            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        if key.startswith("train."):
+            out.setdefault("train", {})[key.removeprefix("train.")] = value
+        elif key in DEFAULTS and key != "train":
+            out[key] = value
+        else:
+            raise UmatError(f"--set {key}: unknown setting; known: "
+                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
+    return out
+
+
+@app.command()
+@user_errors
+def experiment(
+    library: Annotated[Path, typer.Option("--library", help="Library folder (manifest.csv, scans/, maps/).")],
+    strategies: Annotated[str, typer.Option("--strategies", help="Comma-separated strategy names.")]
+    = "sigma_brdf,random,sigma_normals,sigma_rough,sigma_spec",
+    budgets: Annotated[str, typer.Option("--budgets", help="Increasing % of the pool to measure.")]
+    = "10,20,40,60,80,100",
+    preset: Annotated[str, typer.Option("--preset", help="Model preset: tiny, small, paper.")] = "small",
+    steps: Annotated[Optional[int], typer.Option("--steps", help="Training steps per round (default: 2000).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the cold start, training and random picks.")] = 0,
+    name: Annotated[Optional[str], typer.Option("--name", help="Experiment name (default: the library folder's).")] = None,
+    options: Annotated[Optional[list[str]], typer.Option(
+        "--set", help="Campaign setting KEY=VALUE (samples, tile, …, train.KEY), as `campaign create`.")] = None,
+    db: Annotated[Optional[str], typer.Option(
+        "--db", help="Catalog for the experiment, URL or SQLite file (default: ./experiment-NAME.db).")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Run the paper's active-learning experiment: one campaign per strategy, then a comparison report.
+
+    The strategies share one catalog; each trains only on the materials it asked for.
+
+    Run again, it carries on where it stopped.
+
+    Example: umat-al experiment --library lib --strategies sigma_brdf,random --budgets 10,20,40 --preset tiny --steps 200
+    """
+    from pipelines.campaigns import parse_budgets
+    from pipelines.experiment import ExperimentConfig, run_experiment
+
+    config = ExperimentConfig(library=library, strategies=_csv(strategies, "strategy"),
+                              budgets=parse_budgets(budgets), preset=preset, steps=steps, seed=seed, name=name,
+                              db=db, settings=_settings(options or []))
+
+    def say(line: str) -> None:
+        err_console.print(line, highlight=False, soft_wrap=True)
+
+    result = run_experiment(config, log=say)
+    if as_json:
+        console.print_json(json.dumps({"html": str(result.html), "json": str(result.json), "catalog": result.url,
+                                       "finished": result.finished, "beats_random": result.beats_random}))
+    else:
+        console.print(str(result.html), highlight=False, soft_wrap=True)
