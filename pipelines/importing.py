@@ -127,6 +127,19 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
     return items
 
 
+def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes: set[str],
+             rejected: list) -> list[_Item]:
+    """The manifest's rows (only those whose file is among `paths`, if any), or the files given."""
+    files = _expand([Path(p) for p in paths], suffixes, rejected)
+    if manifest is None:
+        return [_Item(_stem_code(f), f, str(f)) for f in files]
+    items = read_manifest(Path(manifest), column=column, rejected=rejected)
+    if paths:
+        wanted = {f.resolve() for f in files}
+        items = [it for it in items if it.path.resolve() in wanted]
+    return items
+
+
 def _check_duplicates(items: list[_Item], rejected: list) -> list[_Item]:
     """One item per code; the same code with two different files is an error."""
     seen: dict[str, _Item] = {}
@@ -148,14 +161,9 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
     if (family is None) == (manifest is None):
         raise UmatError("give either --family F (codes are the file names) or --manifest CSV")
     rejected: list[tuple[str, str]] = []
-    if manifest is not None:
-        items = read_manifest(Path(manifest), column="scan", rejected=rejected)
-        if paths:
-            wanted = {p.resolve() for p in _expand([Path(p) for p in paths], SCAN_SUFFIXES, rejected)}
-            items = [it for it in items if it.path.resolve() in wanted]
-    else:
-        files = _expand([Path(p) for p in paths], SCAN_SUFFIXES, rejected)
-        items = [_Item(_stem_code(f), f, str(f), family) for f in files]
+    items = _collect(paths, manifest, "scan", SCAN_SUFFIXES, rejected)
+    if manifest is None:
+        items = [_Item(it.code, it.path, it.where, family) for it in items]
     if not items and not rejected:
         raise UmatError("no scan files found in " + ", ".join(map(str, paths or [manifest])))
     items = _check_duplicates(items, rejected)
@@ -234,18 +242,12 @@ def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: P
     Requested selections of a measured material are marked measured in the same transaction.
     """
     rejected: list[tuple[str, str]] = []
-    if manifest is not None:
-        items = read_manifest(Path(manifest), column="maps", rejected=rejected)
-        if paths:
-            wanted = {p.resolve() for p in _expand([Path(p) for p in paths], MAP_SUFFIXES, rejected)}
-            items = [it for it in items if it.path.resolve() in wanted]
-    else:
-        files = _expand([Path(p) for p in paths], MAP_SUFFIXES, rejected)
-        # per-map files come in threes: keep one entry per stack
-        by_stack: dict[tuple[Path, str], Path] = {}
-        for f in files:
-            by_stack.setdefault((f.parent.resolve(), _stem_code(f) + f.suffix.lower()), f)
-        items = [_Item(_stem_code(f), f, str(f)) for f in by_stack.values()]
+    items = _collect(paths, manifest, "maps", MAP_SUFFIXES, rejected)
+    if manifest is None:  # per-map files come in threes: keep one entry per stack
+        by_stack: dict[tuple[Path, str], _Item] = {}
+        for it in items:
+            by_stack.setdefault((it.path.parent.resolve(), it.code + it.path.suffix.lower()), it)
+        items = list(by_stack.values())
     if not items and not rejected:
         raise UmatError("no measurement files found in " + ", ".join(map(str, paths or [manifest])))
     items = _check_duplicates(items, rejected)

@@ -92,8 +92,6 @@ def link_measurement(cat: Catalog, m: Measurement, code: str, folder: Path) -> P
 
 def shrink(arr, side: int):
     """(C,H,W) → at most `side` pixels on the long side, by block means (no new dependency)."""
-    import numpy as np
-
     c, h, w = arr.shape
     f = max(1, -(-max(h, w) // side))
     if f == 1:

@@ -13,6 +13,14 @@ import pytest  # noqa: E402
 from catalog.db import Catalog, init_catalog  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="session")
+def one_torch_thread():
+    """Also for a torch already imported before OMP_NUM_THREADS was set."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 @pytest.fixture
 def catalog(tmp_path) -> Catalog:
     """A fresh catalog at tmp_path/catalog.db with its store at tmp_path/catalog.store."""

@@ -10,14 +10,6 @@ from umat_al.augment import (Augment, AugmentConfig, gaussian_blur, hflip, hsv_j
 from umat_al.errors import UmatError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def normals_from_height(h: torch.Tensor) -> torch.Tensor:
     """(H,W) height, row 0 at the top -> (3,H,W) OpenGL normals (+x right, +y up the image)."""
     d_row, d_col = torch.gradient(h)

@@ -12,14 +12,6 @@ from umat_al.losses import (LossConfig, StyleLoss, adversarial_loss, cutmix_mask
 from umat_al.model import build_discriminator
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def maps(b=2, h=32, w=32, seed=0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     n = torch.randn(b, 3, h, w, generator=g)

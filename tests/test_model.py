@@ -12,15 +12,6 @@ from umat_al.model import PRESETS, Generator, build_discriminator, build_generat
 from umat_al.model.blocks import CBAM, LinearAttention, MobileViTBlock, pad_to_multiple
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP spinning makes 2 threads ~30x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture
 def tiny() -> Generator:
     torch.manual_seed(0)

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from umat_al.cli import app
@@ -15,14 +14,6 @@ from umat_al.metrics import TABLE2_KEYS
 runner = CliRunner()
 TRAIN = ["--preset", "tiny", "--steps", "4", "--batch", "2", "--patch", "32", "--holdout", "0.5",
          "--val-every", "4", "--ckpt-every", "2"]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def cli(*args: str):

@@ -23,15 +23,6 @@ from umat_al.train import TrainConfig, train
 FAST = dict(preset="tiny", batch=2, patch=32, log_every=2, ckpt_every=4, val_every=100)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The test machine's cores are shared: one thread avoids oversubscription stalls."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="session")
 def library(tmp_path_factory) -> Path:
     from umat_al.synth import write_library
