@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                                 "demo", "--json", "--db", db], capture_output=True, text=True, check=True)
         if json.loads(state.stdout).get("campaign_done"):
             break
-        sh("next", "--campaign", "demo", "--db", db)
+        sh("next", "--campaign", "demo", "--k", "5", "--db", db)
         sh("simulate-lab", "--library", str(lib), "--campaign", "demo", "--db", db)
     sh("campaign", "list", "--db", db)
     sh("report", "--campaign", "demo", "--db", db)
