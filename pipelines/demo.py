@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=280)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--budgets", default="10,20,40")
-    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--fresh", action="store_true", help="delete the demo folder first")
     a = ap.parse_args(argv)
