@@ -2,7 +2,7 @@
 active-learning rounds with the simulated gonioreflectometer, ending with the round report.
 
 Runs the same `umat-al` commands a curator would type, printing each one first.
-`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20,40] [--steps 300]`
+`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20] [--steps 150]`
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", type=Path, default=Path("demo"), help="working folder (default ./demo)")
     ap.add_argument("--n", type=int, default=280)
     ap.add_argument("--size", type=int, default=256)
-    ap.add_argument("--budgets", default="10,20,40")
+    ap.add_argument("--budgets", default="10,20")
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--fresh", action="store_true", help="delete the demo folder first")

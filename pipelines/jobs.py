@@ -195,7 +195,8 @@ TABLE2_NAMES = {"l_brdf": "l_brdf", "angular_deg": "angular_deg", "l1_roughness"
                 "rho_roughness": "rough_rho", "l1_specular": "spec_l1", "rho_specular": "spec_rho"}
 
 
-def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int) -> dict[str, Any]:
+def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
+                 pixels: int = 0) -> dict[str, Any]:
     """Table-2 metrics, L_BRDF, artifact rate and Pearson(σ_BRDF, L_BRDF) over the test split."""
     import torch
 
@@ -204,7 +205,8 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
 
     rows, flags = [], []
     for code, family, scan_path, maps_path in test:
-        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed)
+        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
+                              pixels=pixels)
         gt = torch.from_numpy(images.read_maps(maps_path).to_array())
         est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
         t2 = M.table2(gt, est)
@@ -398,7 +400,8 @@ def evaluate(step: Step) -> str:
         ck = s.get(Checkpoint, rnd.checkpoint_id)
     n_train = len(json.loads((folder / "train.json").read_text())["codes"])
     metrics = test_metrics(model, test, everyone, samples=step.setting(camp, "samples"),
-                           tile=step.setting(camp, "tile"), overlap=step.setting(camp, "overlap"), seed=camp.seed)
+                           tile=step.setting(camp, "tile"), overlap=step.setting(camp, "overlap"), seed=camp.seed,
+                           pixels=step.setting(camp, "score_pixels"))  # σ_BRDF scalar for ρ(σ, L_BRDF)
     metrics = {"n_train": n_train, "budget": rnd.budget, **metrics,
                "train_curve": train_curve(Path(ck.path)),
                "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
