@@ -283,14 +283,14 @@ def _summary(d: dict) -> str:
     if b is None or not b["rows"]:
         return head + " σ_BRDF against random: not comparable (both strategies need an evaluated round)."
     wins = sum(r["cells"]["l_brdf"]["better"] for r in b["rows"] if "l_brdf" in r["cells"] and not r["same_training_set"])
-    same = (f" (at {', '.join(fmt(x) + '%' for x in b['same_training_set'])} both trained on the very same "
-            f"materials, the shared cold start or the whole pool, so that is not judged)") if b["same_training_set"] else ""
+    same = (f"; not judged at {', '.join(fmt(x) + '%' for x in b['same_training_set'])}, where both trained on "
+            f"the very same materials (the shared cold start, or the whole pool)") if b["same_training_set"] else ""
     if not b["budgets"]:
         return head + " σ_BRDF against random: no budget yet where their training sets differ" + same + "."
     every = [m for m, ok in b["every_budget"].items() if ok]
-    return (head + f" σ_BRDF has a lower L_BRDF than random at {wins} of {len(b['budgets'])} budgets"
-            f" ({', '.join(fmt(x) + '%' for x in b['budgets'])}){same}; it beats random at every one of them on "
-            + (", ".join(plots.METRICS[m][0] for m in every) if every else "no metric") + ".")
+    return (head + f" σ_BRDF has a lower L_BRDF than random at {wins} of {len(b['budgets'])} judged budgets"
+            f" ({', '.join(fmt(x) + '%' for x in b['budgets'])}) and beats it at every judged budget on "
+            + (", ".join(plots.METRICS[m][0] for m in every) if every else "no metric") + same + ".")
 
 
 def write_experiment_report(cat: Catalog, name: str, campaigns: list[str]) -> Path:
