@@ -59,7 +59,8 @@ def pct_change(new: float | None, old: float | None) -> float | None:
 def fmt_pct_change(change: float | None) -> str:
     if change is None:
         return "—"
-    text = f"{change * 100:+.0f}%"
+    pct = change * 100
+    text = f"{pct:+.1f}%" if abs(pct) < 1 else f"{pct:+.0f}%"  # never a bare "−0%"
     return text.replace("-", "−")
 
 

@@ -16,7 +16,7 @@ from sqlalchemy import func, select, update
 from typer.testing import CliRunner
 
 from catalog.db import init_catalog
-from catalog.models import Campaign, Material, Round, Selection
+from catalog.models import Campaign, Family, Material, Round, Selection
 from pipelines.experiment import ExperimentConfig, beats, run_experiment
 from pipelines.importing import import_scans
 from pipelines.workspace import round_dir, runs_dir
@@ -45,12 +45,8 @@ def _sets(options: dict) -> list[str]:
 def experiment(tmp_path_factory):
     from umat_al.synth import write_library
 
-    import torch
-
     mp = pytest.MonkeyPatch()
     mp.delenv("UMAT_AL_RUNS", raising=False)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # 2 shared cores: one thread per process is many times faster here
     root = tmp_path_factory.mktemp("experiment")
     library = root / "lib"
     write_library(library, n=28, size=64, seed=5)
@@ -59,7 +55,6 @@ def experiment(tmp_path_factory):
     import_scans(cat, manifest=library / "manifest.csv")
     with cat.session() as s:
         rows = s.execute(select(Material.code, Material.family_id)).all()
-        from catalog.models import Family
         fam = dict(s.execute(select(Family.id, Family.name)).all())
         test = [min(c for c, f in rows if fam[f] == name) for name in TEST_FAMILIES]
         s.execute(update(Material).where(Material.code.in_(test)).values(split="test"))
@@ -69,7 +64,6 @@ def experiment(tmp_path_factory):
     yield cat, library, db, test, result
     cat.close()
     mp.undo()
-    torch.set_num_threads(threads)
 
 
 def test_the_command_prints_where_the_report_is(experiment):

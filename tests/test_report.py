@@ -19,7 +19,7 @@ from catalog.db import Catalog
 from catalog.models import (Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score,
                             Selection)
 from pipelines.campaigns import UnknownCampaign
-from pipelines.report import ReportUnavailable, find_round, write_round_report
+from pipelines.report import ReportUnavailable, find_round, fmt_pct_change, pct_change, write_round_report
 from pipelines.workspace import round_dir
 from umat_al.cli import app
 
@@ -231,7 +231,9 @@ def test_summary_says_what_happened(written):
     cat, ids, _ = written
     html, data = _read(written, "lab1")
     now, before = (_round(cat, ids[k]).metrics["test"]["l_brdf"] for k in ("lab1", "lab0"))
-    change = f"{(now - before) / before * 100:+.0f}%".replace("-", "−")
+    pct = (now - before) / before * 100
+    assert abs(pct) >= 1  # the fixture's rounds differ by a few percent: printed without decimals
+    change = f"{pct:+.0f}%".replace("-", "−")
     summary = data["summary"]
     assert summary.startswith("Round 1 of campaign lab")
     assert "trained on 6 materials (50% of the pool)" in summary
@@ -272,6 +274,12 @@ def test_round_still_training_renders(lab):
     assert '<img class="plot"' in html  # the budget curve of the earlier rounds still shows
     for section in SECTIONS:
         assert f'id="{section}"' in html
+
+
+@pytest.mark.parametrize("new, old, text", [(0.9, 1.0, "−10%"), (0.998, 1.0, "−0.2%"), (1.5, 1.0, "+50%"),
+                                            (1.0, 0.0, "—"), (None, 1.0, "—")])
+def test_relative_changes_are_printed_with_a_sign(new, old, text):
+    assert fmt_pct_change(pct_change(new, old)) == text
 
 
 def test_non_finite_metric_is_null_in_json_and_a_dash_in_html(lab):
