@@ -14,13 +14,15 @@
 A model that turns out missing or corrupt after training (BadCheckpoint while scoring or
 evaluating) sends the round back to training: its derived rows (scores, metrics) are dropped
 in one transaction and the model is retrained.
+
+What a trained model is measured with (σ of a scan, the test metrics, the embedding map) is
+`pipelines.evaluation`; this module does the catalog side of each step.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -28,14 +30,14 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from sqlalchemy import delete, select
 
 from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines.campaigns import Pool, pool, target_count
+from pipelines.evaluation import finite, store_value, test_metrics, train_curve, uncertainty
 from pipelines.lease import Lease
-from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, round_dir, shrink, thumb_path,
+from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, round_dir, thumb_path,
                                  thumbnail)
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
 from umat_al.strategies import Candidate, Pick, get_strategy, stratified_random
@@ -93,145 +95,6 @@ def _timings(rnd: Round, **values: float) -> dict[str, float]:
     return {**(rnd.timings or {}), **{k: round(v, 3) for k, v in values.items()}}
 
 
-# --- measuring a model -------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Uncertainty:
-    sigma_brdf: float
-    sigma_normals: float
-    sigma_rough: float
-    sigma_spec: float
-    sigma_map: np.ndarray  # (h,w), shrunk for display
-
-
-def _predict(model, scan_path: Path, *, samples: int, tile: int, overlap: int, seed: int, pixels: int = 0):
-    """Maps and σ of one scan.  A scan that fits one tile, with `pixels` > 0, gets its σ from a
-    fixed-seed stratified subset of that many pixels (umat_al.uncertainty, `pixels=`): the
-    ranking scalar at ~1.1-1.3x the cost of one forward instead of ~10x (bench/bench_uncertainty.py),
-    and σ maps at the subset grid's resolution, enough for thumbnails.  Larger scans are tiled."""
-    import torch
-
-    from umat_al import io as images
-    from umat_al.infer import TiledPrediction, predict_tiled
-    from umat_al.uncertainty import mc_predict
-
-    scan = images.read_scan(scan_path)
-    h, w = scan.size
-    if samples and pixels and max(h, w) <= tile and pixels < h * w:
-        mc = mc_predict(model, torch.from_numpy(scan.rgb), samples=samples, seed=seed, pixels=pixels)
-        sig = {k: np.asarray(v, np.float32)[None] for k, v in mc.sigma_maps.items() if not k.endswith("_mean")}
-        return scan, TiledPrediction(maps=np.asarray(mc.prediction, np.float32), sigma=sig,
-                                     sigma_brdf_map=np.asarray(mc.sigma_brdf_map, np.float32)[None],
-                                     sigma_brdf=float(mc.sigma_brdf),
-                                     sigma_means={k: float(v.mean()) for k, v in sig.items()},
-                                     timings=dict(mc.timings))
-    return scan, predict_tiled(model, scan.rgb, tile=tile, overlap=min(overlap, tile // 4), samples=samples,
-                               seed=seed)
-
-
-def _store_value(x: float | None) -> float:
-    """Scores are NOT NULL: a non-finite σ is stored as −inf (ranked last by every strategy)."""
-    return float(x) if x is not None and np.isfinite(x) else float("-inf")
-
-
-def uncertainty(model, scan_path: Path, *, samples: int, tile: int, overlap: int, seed: int,
-                map_side: int, pixels: int = 0) -> Uncertainty:
-    """σ_BRDF, the per-map mean σ and the σ_BRDF pixel map of one scan (MC Dropout)."""
-    _, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
-    means = pred.sigma_means or {}
-    per = {key: next((v for k, v in means.items() if k.startswith(prefix)), None)
-           for key, prefix in (("n", "norm"), ("r", "rough"), ("s", "spec"))}
-    return Uncertainty(_store_value(pred.sigma_brdf), _store_value(per["n"]), _store_value(per["r"]),
-                       _store_value(per["s"]), shrink(np.asarray(pred.sigma_brdf_map, np.float32), map_side)[0])
-
-
-def finite(obj: Any) -> Any:
-    """JSON-safe: non-finite floats become None, numpy scalars become Python numbers."""
-    if isinstance(obj, dict):
-        return {k: finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def _pca2(x: np.ndarray) -> np.ndarray:
-    """(N,D) -> (N,2) principal coordinates, signs fixed (largest loading positive)."""
-    if len(x) < 2:
-        return np.zeros((len(x), 2))
-    x = x - x.mean(axis=0)
-    _, _, vt = np.linalg.svd(x, full_matrices=False)
-    vt = vt[:2] * np.sign(vt[:2, [np.argmax(np.abs(v)) for v in vt[:2]]].diagonal())[:, None]
-    out = x @ vt.T
-    return np.pad(out, ((0, 0), (0, 2 - out.shape[1])))
-
-
-def embedding(model, everyone, *, side: int) -> dict[str, Any]:
-    """Generator.embed of every pool and test scan (centre crop of `side`), reduced to 2-D by PCA."""
-    import torch
-
-    from umat_al import io as images
-
-    vecs = []
-    with torch.inference_mode():
-        for _, _, _, path in everyone:
-            rgb = images.read_scan(path).rgb
-            h, w = rgb.shape[1:]
-            t, l = max(0, (h - side) // 2), max(0, (w - side) // 2)
-            crop = torch.from_numpy(np.ascontiguousarray(rgb[:, t:t + side, l:l + side]))[None]
-            vecs.append(model.embed(crop)[0].double().numpy())
-    xy = _pca2(np.stack(vecs)) if vecs else np.zeros((0, 2))
-    return {"method": "pca", "points": [{"code": c, "family": f, "x": float(x), "y": float(y), "picked": False,
-                                         "split": split} for (c, f, split, _), (x, y) in zip(everyone, xy)]}
-
-
-#: Round.metrics names (contract) of metrics.table2's keys.
-TABLE2_NAMES = {"l_brdf": "l_brdf", "angular_deg": "angular_deg", "l1_roughness": "rough_l1",
-                "rho_roughness": "rough_rho", "l1_specular": "spec_l1", "rho_specular": "spec_rho"}
-
-
-def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
-                 pixels: int = 0) -> dict[str, Any]:
-    """Table-2 metrics, L_BRDF, artifact rate and Pearson(σ_BRDF, L_BRDF) over the test split."""
-    import torch
-
-    from umat_al import io as images
-    from umat_al import metrics as M
-
-    rows, flags = [], []
-    for code, family, scan_path, maps_path in test:
-        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
-                              pixels=pixels)
-        gt = torch.from_numpy(images.read_maps(maps_path).to_array())
-        est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
-        t2 = M.table2(gt, est)
-        flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))
-        rows.append({"code": code, "family": family, **{TABLE2_NAMES[k]: v for k, v in t2.items()},
-                     "sigma_brdf": pred.sigma_brdf})
-    summary: dict[str, Any] = {k: float(np.nanmean([r[k] for r in rows])) if rows else None
-                               for k in TABLE2_NAMES.values()}
-    summary["artifact_rate"] = float(np.mean(flags)) if flags else None
-    summary["pearson_sigma_lbrdf"] = (M.pearson(torch.tensor([r["sigma_brdf"] for r in rows]),
-                                                torch.tensor([r["l_brdf"] for r in rows]))
-                                      if len(rows) >= 2 else None)
-    per = [{k: r.get(k) for k in ("code", "family", "l_brdf", "angular_deg", "rough_l1", "spec_l1", "sigma_brdf")}
-           for r in rows]
-    return {"test": summary, "per_material": per, "embedding": embedding(model, everyone, side=tile)}
-
-
-def train_curve(run: Path) -> list[dict[str, float]]:
-    """The training losses the trainer logged (history.json), one row per log interval."""
-    try:
-        return list(json.loads((run / "history.json").read_text()).get("train", []))
-    except (OSError, ValueError):
-        return []
-
-
 # --- training ----------------------------------------------------------------------------------
 
 def _train_set(step: Step, camp: Campaign, folder: Path) -> list[tuple[Path, Path]]:
@@ -271,26 +134,12 @@ def _move_aside(path: Path, why: str, step: Step) -> Path | None:
     return dest
 
 
-def _warm_start(step: Step, camp: Campaign, run: Path, pairs, config) -> int:
-    """Seed `run` with the previous training round's last checkpoint; the steps it starts from."""
-    from umat_al import checkpoint, train as trainer
-
+def _warm_start(step: Step, camp: Campaign) -> Checkpoint | None:
+    """The previous trained round's Checkpoint row: where a warm-started round begins."""
     with step.cat.session() as s:
-        prev = s.scalar(select(Checkpoint).join(Round, Checkpoint.id == Round.checkpoint_id)
+        return s.scalar(select(Checkpoint).join(Round, Checkpoint.id == Round.checkpoint_id)
                         .where(Round.campaign_id == camp.id, Round.index < step.index)
                         .order_by(Round.index.desc()).limit(1))
-    if prev is None or run.exists():
-        return 0
-    ckpt = checkpoint.require(prev.path)
-    (run / checkpoint.CHECKPOINTS).mkdir(parents=True)
-    shutil.copytree(ckpt.path, run / checkpoint.CHECKPOINTS / ckpt.path.name)
-    (run / checkpoint.CHECKPOINTS / checkpoint.LATEST).write_text(ckpt.path.name)
-    pairs = trainer._as_pairs(pairs)
-    record = {"train": replace(config, steps=ckpt.step + camp.steps).as_dict(),
-              "data": {"train": trainer._describe(pairs), "val": []}}
-    checkpoint.write_json_atomic(run / "config.json", record)
-    step.log(f"warm start from {prev.path} (step {ckpt.step})")
-    return ckpt.step
 
 
 def train(step: Step) -> str:
@@ -308,18 +157,22 @@ def train(step: Step) -> str:
     except TypeError as e:
         raise UmatError(f"campaign {camp.name}: bad training setting ({e})") from None
     t0 = time.perf_counter()
-    start = _warm_start(step, camp, run, pairs, config) if camp.warm_start else 0
-    total = start + camp.steps if camp.warm_start else config.steps
+    prev = _warm_start(step, camp) if camp.warm_start else None
+    init = checkpoint.require(prev.path) if prev is not None else None
+    start = init.step if init else 0
+    if init is not None and not run.exists():
+        step.log(f"round {rnd.index}: warm start from {prev.path} (step {start})")
+    total = start + config.steps
     for attempt in (1, 2):
         try:
             ckpt = checkpoint.find(run) if run.exists() else None
-            done = ckpt.step if ckpt else 0
-            if done:
+            done = ckpt.step if ckpt else start
+            if done > start:
                 step.log(f"round {rnd.index}: resuming training from step {done} of {total}")
             while True:
                 target = min(total, done + config.ckpt_every)
                 result = run_training(pairs, run, replace(config, steps=target), resume=True,
-                                      progress=step.progress)
+                                      progress=step.progress, init_from=init.path if init else None)
                 done = result.step
                 step.lease.renew()  # LeaseLost here if another process took the campaign over
                 if done >= total:
@@ -330,8 +183,6 @@ def train(step: Step) -> str:
             if attempt == 2:
                 raise
             _move_aside(run, str(e), step)
-            if camp.warm_start:
-                _warm_start(step, camp, run, pairs, config)
     model = checkpoint.load_generator(run)
     ident = model.checkpoint
     with step.cat.transaction(actor=step.actor) as tx:
@@ -509,7 +360,7 @@ def _commit_picks(step: Step, rnd: Round, picks: list[Pick], t0: float, what: st
         ids = dict(s.execute(select(Material.code, Material.id).where(Material.code.in_([p.code for p in picks]))).all())
         for p in picks:
             s.add(Selection(round_id=rnd.id, material_id=ids[p.code], rank=p.rank,
-                            score=_store_value(p.score), reason=p.reason))
+                            score=store_value(p.score), reason=p.reason))
         r = s.get(Round, rnd.id)
         if r.metrics and "embedding" in r.metrics:
             picked = {p.code for p in picks}

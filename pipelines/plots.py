@@ -154,6 +154,8 @@ def family_bars(rows: Sequence[Mapping]) -> str:
                 color=[family_color(n, names) for n in names])
         ax.set_title(label, fontsize=9)
         ax.tick_params(labelsize=8)
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=4))  # a narrow σ range gave 6 long labels that overlapped
+        ax.ticklabel_format(axis="x", useOffset=False)
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(ys, [f"{n} ({r['n']})" for n, r in zip(names, rows)], fontsize=8)
     return _uri(fig)

@@ -41,9 +41,16 @@ def test_ordering_does_not_depend_on_row_order():
 
 def test_reason_names_score_and_place():
     picks = get_strategy("sigma_brdf").rank(TABLE)
-    assert picks[0].reason == "\u03c3_BRDF \u22121.00, 1st highest of 3 unmeasured"
-    assert picks[1].reason.startswith("\u03c3_BRDF \u22122.00, 2nd highest of 3")
+    assert picks[0].reason == "\u03c3_BRDF \u22121.000, 1st highest of 3 unmeasured"
+    assert picks[1].reason.startswith("\u03c3_BRDF \u22122.000, 2nd highest of 3")
     assert picks[0].score == -1.0
+
+
+def test_reasons_tell_close_scores_apart():
+    close = [cand("A", brdf=-2.7912), cand("B", brdf=-2.7941), cand("C", brdf=0.000123)]
+    reasons = [p.reason for p in get_strategy("sigma_brdf").rank(close)]
+    assert reasons[0].startswith("\u03c3_BRDF 0.0001230,") and reasons[1].startswith("\u03c3_BRDF \u22122.791,")
+    assert reasons[2].startswith("\u03c3_BRDF \u22122.794,")
 
 
 def test_ties_go_by_code_and_say_so():

@@ -102,6 +102,22 @@ def test_resume_reproduces_the_straight_run(tmp_path, pairs):
     assert straight.history == resumed.history
 
 
+def test_init_from_continues_another_run_on_new_data(tmp_path, pairs):
+    first = train(pairs[:10], tmp_path / "first", TrainConfig(steps=4, **FAST), progress=False)
+    before = weights(tmp_path / "first")
+    warm = train(pairs, tmp_path / "warm", TrainConfig(steps=8, **FAST), progress=False,
+                 init_from=tmp_path / "first")
+    cold = train(pairs, tmp_path / "cold", TrainConfig(steps=8, **FAST), progress=False)
+    assert warm.step == 8 and warm.history[:2] == first.history  # its log starts with the first run's
+    assert warm.history != cold.history
+    assert all(torch.equal(before[k], weights(tmp_path / "first")[k]) for k in before)  # only read
+    again = train(pairs, tmp_path / "warm", TrainConfig(steps=10, **FAST), resume=True, progress=False,
+                  init_from=tmp_path / "first")
+    assert again.step == 10
+    with pytest.raises(RunConflict, match="training data"):  # resuming it needs the same starting point
+        train(pairs, tmp_path / "warm", TrainConfig(steps=12, **FAST), resume=True, progress=False)
+
+
 def test_seed_changes_the_weights(tmp_path, pairs):
     cfg = dict(steps=2, adversarial=False, **FAST)
     train(pairs, tmp_path / "s0", TrainConfig(seed=0, **cfg), progress=False)

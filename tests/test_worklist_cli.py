@@ -49,6 +49,10 @@ def test_next_as_csv_and_table(lab):
     assert set(rows[0]) == {"code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round"}
     table = cli(lab, "next")
     assert table.exit_code == 0 and rows[0]["code"] in table.output and "measure next" in table.output
+    folder = str(Path(rows[0]["thumbnail"]).parent)
+    flat = table.output.replace("\n", "").replace(" ", "")
+    assert "thumbnails(scan|σ_BRDFmap):" in flat and folder.replace(" ", "") in flat  # named once, below
+    assert table.output.count("round-0/thumbs") <= 1
 
 
 @pytest.mark.parametrize("args, message", [

@@ -125,6 +125,24 @@ def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
     return Checkpoint(final, step, full_meta)
 
 
+def adopt(run_dir: str | Path, ckpt: Checkpoint) -> Checkpoint:
+    """Copy another run's checkpoint into `run_dir` and make it LATEST: a warm start's first step."""
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / ckpt.path.name
+    if not final.exists():
+        tmp = Path(tempfile.mkdtemp(prefix=f".{ckpt.path.name}.", suffix=".tmp", dir=root))
+        try:
+            shutil.copytree(ckpt.path, tmp, dirs_exist_ok=True)
+            _fsync_dir(tmp)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    _write_latest(root, final.name)
+    return Checkpoint(final, ckpt.step, ckpt.meta)
+
+
 def _write_latest(root: Path, name: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{LATEST}.", suffix=".tmp", dir=root)
     with os.fdopen(fd, "w") as f:

@@ -56,9 +56,9 @@ def ordinal(n: int) -> str:
 
 
 def _num(x: float) -> str:
-    """A value as people read it (2 decimals, or 2 significant digits if tiny), a real minus sign."""
-    text = f"{x:.2f}" if x == 0 or abs(x) >= 0.01 else f"{x:.2g}"
-    return text.replace("-", "\u2212")
+    """A score with 4 significant digits and a real minus sign: the σ_BRDF of an undertrained
+    model spans ~0.01 over a pool, so fewer digits print the same number for every pick."""
+    return f"{x:#.4g}".rstrip(".").replace("-", "\u2212")
 
 
 def _column(table: Sequence[Candidate], name: str) -> np.ndarray:

@@ -171,18 +171,30 @@ def validate(model: torch.nn.Module, dataset: PairDataset, *, tile: int = 512) -
 
 def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfig(), *,
           val_pairs: Sequence | None = None, resume: bool = False, progress: bool = True,
-          split: dict[str, Any] | None = None) -> TrainResult:
+          split: dict[str, Any] | None = None, init_from: str | Path | None = None) -> TrainResult:
     """Train on `pairs` (Pair or (scan_path, maps_path)); checkpoints and logs go to `out_dir`.
 
     `val_pairs` are the held-out materials: validated on every `val_every` steps and listed,
     with the training codes and `split` (how they were chosen), in out_dir/heldout.json.
+
+    `init_from` (another run directory, or one of its checkpoints) warm-starts a new run: it
+    begins where that checkpoint ends, with its weights, optimiser and RNG states and its step,
+    so `config.steps` counts from there (from step 100 with steps=150, it trains 50 steps).
+    The source run is only read; its checkpoint is copied into `out_dir` and recorded in
+    config.json, so resuming the new run needs the same `init_from`.
     """
     from umat_al.model import build_discriminator, build_generator
 
     t_start = time.perf_counter()
     out = Path(out_dir)
     pairs, val = _as_pairs(pairs), _as_pairs(val_pairs or [])
-    ckpt = _prepare_run(out, config, {"train": _describe(pairs), "val": _describe(val)}, resume=resume)
+    data: dict[str, Any] = {"train": _describe(pairs), "val": _describe(val)}
+    init = checkpoint.require(init_from) if init_from is not None else None
+    if init is not None:
+        data["init_from"] = {"checkpoint": str(init.path.resolve()), "step": init.step}
+    ckpt = _prepare_run(out, config, data, resume=resume)
+    if ckpt is None and init is not None:
+        ckpt = checkpoint.adopt(out, init)
     checkpoint.write_json_atomic(out / HELDOUT, {"held_out": [p.code for p in val],
                                                  "train": [p.code for p in pairs], "split": split})
     dataset = PairDataset(pairs)

@@ -215,9 +215,15 @@ def next_(campaign: CampaignOption = None,
     if not items:
         _say(f"campaign {name}: nothing requested now (`umat-al round status` says why)")
         return
-    table = Table("rank", "code", "family", "σ_BRDF", "why", "thumbnail", title=f"campaign {name}: measure next")
+    # Thumbnails are THUMBS/CODE.png: one folder, named under the table, leaves the reasons room.
+    folders = {str(Path(i.thumbnail).parent) for i in items if i.thumbnail}
+    shared = folders.pop() if len(folders) == 1 and all(i.thumbnail for i in items) else None
+    table = Table("rank", "code", "family", "σ_BRDF", "why", *([] if shared else ["thumbnail"]),
+                  title=f"campaign {name}: measure next",
+                  caption=f"thumbnails (scan | σ_BRDF map): {Path(shared) / 'CODE.png'}" if shared else None)
     for i in items:
-        table.add_row(str(i.rank), i.code, i.family, _num(i.sigma_brdf), i.reason, i.thumbnail or "—")
+        table.add_row(str(i.rank), i.code, i.family, _num(i.sigma_brdf), i.reason,
+                      *([] if shared else [i.thumbnail or "—"]))
     console.print(table)
 
 
