@@ -66,6 +66,17 @@ def fmt_pct_change(change: float | None) -> str:
 
 # --- writing files -----------------------------------------------------------------------------
 
+def fmt_when(iso: str | None) -> str:
+    """An ISO timestamp as a lab manager reads it: "2026-12-12 13:00 UTC" (the JSON keeps ISO)."""
+    if not iso:
+        return "—"
+    from datetime import datetime, timezone
+
+    t = datetime.fromisoformat(iso)
+    t = t.astimezone(timezone.utc) if t.tzinfo else t.replace(tzinfo=timezone.utc)
+    return f"{t:%Y-%m-%d %H:%M} UTC"
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Write `data` to `path` through a temp file in the same folder and os.replace."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -86,6 +97,7 @@ def render(template: str, **context: Any) -> str:
                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
     env.filters["num"] = fmt
     env.filters["change"] = fmt_pct_change
+    env.filters["when"] = fmt_when
     return env.get_template(template).render(**context)
 
 

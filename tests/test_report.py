@@ -19,7 +19,8 @@ from catalog.db import Catalog
 from catalog.models import (Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score,
                             Selection)
 from pipelines.campaigns import UnknownCampaign
-from pipelines.report import ReportUnavailable, find_round, fmt_pct_change, pct_change, write_round_report
+from pipelines.report import (ReportUnavailable, find_round, fmt_pct_change, fmt_when, pct_change,
+                              write_round_report)
 from pipelines.workspace import round_dir
 from umat_al.cli import app
 
@@ -280,6 +281,13 @@ def test_round_still_training_renders(lab):
                                             (1.0, 0.0, "—"), (None, 1.0, "—")])
 def test_relative_changes_are_printed_with_a_sign(new, old, text):
     assert fmt_pct_change(pct_change(new, old)) == text
+
+
+@pytest.mark.parametrize("iso, text", [("2026-12-12T13:00:23.553272+00:00", "2026-12-12 13:00 UTC"),
+                                       ("2026-12-12T14:05:00+01:00", "2026-12-12 13:05 UTC"),
+                                       ("2026-12-12T13:00:00", "2026-12-12 13:00 UTC"), (None, "—")])
+def test_times_are_printed_in_utc_to_the_minute(iso, text):
+    assert fmt_when(iso) == text
 
 
 def test_non_finite_metric_is_null_in_json_and_a_dash_in_html(lab):
