@@ -2,9 +2,10 @@
 
     .venv/bin/python bench/bench_train_step.py [--presets tiny small paper] [--steps 3] [--threads N]
 
-Prints, per preset, the generator's size and the mean / min seconds of a step after one warm-up
-step, all measured in this run.  Inputs are random patches with unit normals: the time of a
-step does not depend on what the pixels show.
+Prints, per preset, the generator's size and the mean / min seconds of `umat_al.train.train_step`
+after one warm-up step, in the layout training uses (`train.MEMORY_FORMAT`, channels-last) and
+in plain contiguous layout, alternating, with the ratio of the two, all measured in this run.
+Inputs are random patches with unit normals: a step's time does not depend on the pixels.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import time
 
 import torch
 
-from umat_al.losses import LossConfig, discriminator_loss, generator_loss
+from umat_al.losses import LossConfig
 from umat_al.model import build_discriminator, build_generator, describe
+from umat_al.train import MEMORY_FORMAT, train_step
 
 
 def batch(b: int, side: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,29 +29,26 @@ def batch(b: int, side: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]
     return x, y
 
 
-def step_seconds(preset: str, *, b: int, side: int, steps: int) -> tuple[str, list[float]]:
+def step_seconds(preset: str, *, b: int, side: int, steps: int, memory_format: torch.memory_format,
+                 ) -> tuple[str, list[float]]:
     torch.manual_seed(0)
-    G, D = build_generator(preset).train(), build_discriminator(preset).train()
+    G = build_generator(preset).train().to(memory_format=memory_format)
+    D = build_discriminator(preset).train().to(memory_format=memory_format)
     opt_g = torch.optim.AdamW(G.parameters(), lr=2e-4, betas=(0.5, 0.999))
     opt_d = torch.optim.AdamW(D.parameters(), lr=2e-4, betas=(0.5, 0.999))
     losses, rng = LossConfig(), torch.Generator().manual_seed(0)
-    x, y = batch(b, side)
+    x, y = (t.contiguous(memory_format=memory_format) for t in batch(b, side))
+    fill = torch.utils.deterministic.fill_uninitialized_memory
+    torch.utils.deterministic.fill_uninitialized_memory = False  # as train() runs
     times = []
-    for i in range(steps + 1):
-        t0 = time.perf_counter()
-        fake = G(x)
-        d_total, _ = discriminator_loss(D, x, y, fake, config=losses, generator=rng)
-        opt_d.zero_grad(set_to_none=True)
-        d_total.backward()
-        opt_d.step()
-        D.requires_grad_(False)
-        g_total, _ = generator_loss(fake, y, scan=x, discriminator=D, config=losses, generator=rng)
-        opt_g.zero_grad(set_to_none=True)
-        g_total.backward()
-        opt_g.step()
-        D.requires_grad_(True)
-        if i:  # the first step is a warm-up
-            times.append(time.perf_counter() - t0)
+    try:
+        for i in range(steps + 1):
+            t0 = time.perf_counter()
+            train_step(G, D, opt_g, opt_d, x, y, losses=losses, generator=rng)
+            if i:  # the first step is a warm-up
+                times.append(time.perf_counter() - t0)
+    finally:
+        torch.utils.deterministic.fill_uninitialized_memory = fill
     return describe(G), times
 
 
@@ -66,9 +65,17 @@ def main() -> None:
     print(f"train step (G+D, full losses), batch {args.batch} of {args.patch}² patches, "
           f"{torch.get_num_threads()} torch threads, {args.steps} timed steps after 1 warm-up")
     for preset in args.presets:
-        size, times = step_seconds(preset, b=args.batch, side=args.patch, steps=args.steps)
-        print(f"{preset:>6}: mean {sum(times) / len(times):7.3f} s/step, min {min(times):7.3f} s  ({size})",
-              flush=True)
+        runs: dict[str, list[float]] = {"train layout": [], "contiguous": []}
+        for _ in range(2):  # alternate, so load that comes and goes hits both
+            for name, fmt in (("train layout", MEMORY_FORMAT), ("contiguous", torch.contiguous_format)):
+                size, times = step_seconds(preset, b=args.batch, side=args.patch, steps=args.steps,
+                                           memory_format=fmt)
+                runs[name] += times
+        mean = {k: sum(v) / len(v) for k, v in runs.items()}
+        for name, times in runs.items():
+            print(f"{preset:>6} {name:>12}: mean {mean[name]:7.3f} s/step, min {min(times):7.3f} s  ({size})",
+                  flush=True)
+        print(f"{preset:>6}: contiguous / train layout = {mean['contiguous'] / mean['train layout']:.2f}x", flush=True)
 
 
 if __name__ == "__main__":

@@ -40,6 +40,9 @@ from umat_al.losses import LossConfig, discriminator_loss, generator_loss
 #: Settings that change only how long a run goes or how often it reports; a resume may change them.
 PROGRESS_ONLY = ("steps", "val_every", "ckpt_every", "log_every")
 HELDOUT = "heldout.json"
+#: Layout of the models and batches while training: channels-last convolutions are ~20% faster
+#: on CPU (oneDNN) for the tiny preset (bench/bench_train_step.py prints the ratio).
+MEMORY_FORMAT = torch.channels_last
 BASELINE_LOSSES = LossConfig(adv=0.0, style=0.0, freq=0.0, cons=0.0, cutmix_prob=0.0)
 
 
@@ -169,6 +172,33 @@ def validate(model: torch.nn.Module, dataset: PairDataset, *, tile: int = 512) -
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
+def train_step(G: torch.nn.Module, D: torch.nn.Module | None, opt_g: torch.optim.Optimizer,
+               opt_d: torch.optim.Optimizer | None, x: torch.Tensor, y: torch.Tensor, *, losses: LossConfig,
+               generator: torch.Generator | None = None) -> dict[str, float]:
+    """One optimisation step on scans `x` and measured maps `y`: if `D`, a D step on the detached
+    prediction (real, fake and maybe CutMix in one batch), then a G step on L_G with D frozen.
+    Returns the logged losses (loss_g, loss_d and L_G's terms)."""
+    fake = G(x)
+    row: dict[str, float] = {}
+    if D is not None:
+        d_total, d_terms = discriminator_loss(D, x, y, fake, config=losses, generator=generator)
+        opt_d.zero_grad(set_to_none=True)
+        d_total.backward()
+        opt_d.step()
+        row["loss_d"] = float(d_terms["total"])
+        D.requires_grad_(False)
+    try:
+        g_total, g_terms = generator_loss(fake, y, scan=x, discriminator=D, config=losses, generator=generator)
+        opt_g.zero_grad(set_to_none=True)
+        g_total.backward()
+        opt_g.step()
+    finally:
+        if D is not None:
+            D.requires_grad_(True)
+    row.update({"loss_g": float(g_terms["total"]), **{k: float(v) for k, v in g_terms.items() if k != "total"}})
+    return row
+
+
 def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfig(), *,
           val_pairs: Sequence | None = None, resume: bool = False, progress: bool = True,
           split: dict[str, Any] | None = None, init_from: str | Path | None = None) -> TrainResult:
@@ -202,15 +232,19 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     patch = min(config.patch, dataset.min_side())
 
     deterministic = torch.are_deterministic_algorithms_enabled()
+    fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(True, warn_only=True)
+    # Deterministic mode also NaN-fills every new empty tensor (a debugging aid, ~5% of a CPU
+    # step); the results are the same without it.
+    torch.utils.deterministic.fill_uninitialized_memory = False
     random.seed(config.seed)
     np.random.seed(config.seed)
     torch.manual_seed(config.seed)
     gens = {name: torch.Generator().manual_seed(config.seed * 1000 + k)
             for k, name in enumerate(("data", "augment", "loss"))}
 
-    G = build_generator(config.preset, **config.generator)
-    D = build_discriminator(config.preset) if config.adversarial else None
+    G = build_generator(config.preset, **config.generator).to(memory_format=MEMORY_FORMAT)
+    D = build_discriminator(config.preset).to(memory_format=MEMORY_FORMAT) if config.adversarial else None
     opt_g = torch.optim.AdamW(G.parameters(), lr=config.lr_g, betas=config.betas, weight_decay=config.weight_decay)
     opt_d = torch.optim.AdamW(D.parameters(), lr=config.lr_d, betas=config.betas,
                               weight_decay=config.weight_decay) if D is not None else None
@@ -260,24 +294,9 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
                 x, y = torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views])
             losses = dataclasses.replace(config.losses, cutmix_prob=config.losses.cutmix_prob
                                          * min(1.0, step / config.cutmix_warmup))
-            fake = G(x)
-            row: dict[str, float] = {}
-            if D is not None:
-                d_total, d_terms = discriminator_loss(D, x, y, fake, config=losses, generator=gens["loss"])
-                opt_d.zero_grad(set_to_none=True)
-                d_total.backward()
-                opt_d.step()
-                row["loss_d"] = float(d_terms["total"])
-                D.requires_grad_(False)
-            g_total, g_terms = generator_loss(fake, y, scan=x, discriminator=D, config=losses,
-                                              generator=gens["loss"])
-            opt_g.zero_grad(set_to_none=True)
-            g_total.backward()
-            opt_g.step()
-            if D is not None:
-                D.requires_grad_(True)
+            row = train_step(G, D, opt_g, opt_d, x.contiguous(memory_format=MEMORY_FORMAT),
+                             y.contiguous(memory_format=MEMORY_FORMAT), losses=losses, generator=gens["loss"])
             step += 1
-            row.update({"loss_g": float(g_terms["total"]), **{k: float(v) for k, v in g_terms.items() if k != "total"}})
             window.append(row)
             if step % config.log_every == 0:
                 history.append({"step": step, **{k: float(np.mean([r[k] for r in window])) for k in window[0]}})
@@ -293,6 +312,7 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     finally:
         bar.close()
         torch.use_deterministic_algorithms(deterministic)
+        torch.utils.deterministic.fill_uninitialized_memory = fill
     G.eval()
     return TrainResult(step=step, run_dir=out, history=flushed(), val_history=val_history, model=G,
                        seconds=time.perf_counter() - t_start)
