@@ -1,7 +1,14 @@
 """Tiled prediction of a 4096×4096 scan with the `paper` preset: seconds and peak memory.
 
     .venv/bin/python bench/bench_tiled.py [--size 4096] [--preset paper] [--tile 512] [--overlap 64]
-                                          [--batch 1] [--samples 0] [--model RUN_DIR] [--threads N]
+                                          [--batch 1] [--samples 0] [--pixels N] [--model RUN_DIR] [--threads N]
+    .venv/bin/python bench/bench_tiled.py --size 1024 --preset tiny --tile 256 --overlap 32 --samples 12 \
+                                          --pixels 4096 --compare
+
+`--pixels N` takes σ from a stratified grid of N pixels over the scan (predict_tiled `pixels=`,
+what pool scoring uses).  `--compare` runs three predictions, each in its own subprocess (the
+plain forward, σ at every pixel, σ on the N-pixel grid), and prints each one's time over the
+forward's, all measured in this run.
 
 The prediction runs in a fresh subprocess so its peak RSS (resource.getrusage ru_maxrss) counts
 only the model, the scan and the tiler - not this script.  The goal is < 3 GB.  Without
@@ -49,12 +56,12 @@ def child(args: argparse.Namespace) -> dict:
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t1 = time.perf_counter()
     pred = predict_tiled(model, scan, tile=args.tile, overlap=args.overlap, samples=args.samples,
-                         batch=args.batch)
+                         batch=args.batch, pixels=args.pixels)
     seconds = time.perf_counter() - t1
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     assert pred.maps.shape == (5, args.size, args.size) and np.isfinite(pred.maps).all()
     return {"size": args.size, "preset": args.preset if not args.model else args.model, "tile": args.tile,
-            "overlap": args.overlap, "batch": args.batch, "samples": args.samples, "threads": torch.get_num_threads(),
+            "overlap": args.overlap, "batch": args.batch, "samples": args.samples, "pixels": args.pixels, "threads": torch.get_num_threads(),
             "tiles": int(pred.timings["tiles"]), "seconds": seconds, "make_scan_s": make_s,
             "peak_rss_gb": peak_kb * 1024 / 1e9, "rss_before_predict_gb": rss_before * 1024 / 1e9}
 
@@ -68,21 +75,53 @@ def main() -> None:
     ap.add_argument("--overlap", type=int, default=64)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--samples", type=int, default=0)
+    ap.add_argument("--pixels", type=int, default=None, help="sigma on a stratified grid of this many pixels")
+    ap.add_argument("--compare", action="store_true", help="forward vs sigma at every pixel vs on --pixels")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         print(json.dumps(child(args)))
         return
-    cmd = [sys.executable, __file__, "--child", *sys.argv[1:]]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    if not args.compare:
+        report(run_child(sys.argv[1:]))
+        return
+    if not (args.samples and args.pixels):
+        ap.error("--compare needs --samples and --pixels")
+    base = [a for a in sys.argv[1:] if a != "--compare"]
+    runs = {"forward": run_child(base + ["--samples", "0"]), "sigma, every pixel": run_child(_without(base, "--pixels")),
+            f"sigma, {args.pixels}-pixel grid": run_child(base)}
+    for label, r in runs.items():
+        report(r)
+    forward = runs["forward"]["seconds"]
+    print("  " + "; ".join(f"{label} / forward = {r['seconds'] / forward:.2f}x" for label, r in runs.items()
+                           if label != "forward"))
+
+
+def _without(argv: list[str], flag: str) -> list[str]:
+    """argv less `flag` and its value."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == flag:
+            skip = True
+        elif not a.startswith(flag + "="):
+            out.append(a)
+    return out
+
+
+def run_child(argv: list[str]) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", *argv], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def report(r: dict) -> None:
     verdict = "meets" if r["peak_rss_gb"] < GOAL_GB else "MISSES"
     print(f"tiled prediction {r['size']}x{r['size']}, preset {r['preset']}, tile {r['tile']} overlap {r['overlap']}, "
-          f"batch {r['batch']}, samples {r['samples']}, {r['threads']} threads: {r['tiles']} tiles in "
-          f"{r['seconds']:.1f} s; peak RSS {r['peak_rss_gb']:.2f} GB ({verdict} the < {GOAL_GB:g} GB goal; "
-          f"{r['rss_before_predict_gb']:.2f} GB before predicting)")
-
+          f"batch {r['batch']}, samples {r['samples']}, pixels {(r['pixels'] or 'all') if r['samples'] else '-'}, {r['threads']} threads: "
+          f"{r['tiles']} tiles in {r['seconds']:.1f} s; peak RSS {r['peak_rss_gb']:.2f} GB ({verdict} the "
+          f"< {GOAL_GB:g} GB goal; {r['rss_before_predict_gb']:.2f} GB before predicting)", flush=True)
 
 if __name__ == "__main__":
     main()

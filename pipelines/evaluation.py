@@ -1,9 +1,9 @@
 """Measuring a model: σ of one scan, the test-split metrics of a round, the pool's embedding map.
 
 What `pipelines.jobs` computes with a trained generator, kept apart from the catalog work:
-nothing here touches the database.  σ comes from MC Dropout (`umat_al.uncertainty`); a scan
-that fits one tile takes its σ from a fixed-seed pixel subset (`pixels=`), larger scans are
-predicted tiled (`umat_al.infer`).
+nothing here touches the database.  σ comes from MC Dropout (`umat_al.uncertainty`) on a
+fixed-seed pixel grid over the whole scan (`pixels=`, the campaign's `score_pixels`), every
+tile of a large scan sampling its share (`umat_al.infer.predict_tiled`).
 """
 
 from __future__ import annotations
@@ -27,28 +27,17 @@ class Uncertainty:
 
 
 def _predict(model, scan_path: Path, *, samples: int, tile: int, overlap: int, seed: int, pixels: int = 0):
-    """Maps and σ of one scan.  A scan that fits one tile, with `pixels` > 0, gets its σ from a
-    fixed-seed stratified subset of that many pixels (umat_al.uncertainty, `pixels=`): the
-    ranking scalar at ~1.1-1.3x the cost of one forward instead of ~10x (bench/bench_uncertainty.py),
-    and σ maps at the subset grid's resolution, enough for thumbnails.  Larger scans are tiled."""
-    import torch
-
+    """Maps and σ of one scan, predicted tile by tile.  With `pixels` > 0, σ comes from a
+    fixed-seed stratified grid of about that many pixels over the whole scan, each tile
+    sampling its share (umat_al.infer.predict_tiled, `pixels=`): the ranking scalar at ~1.1-1.9x
+    the cost of one forward instead of ~10x (bench/bench_uncertainty.py, bench/bench_tiled.py),
+    and σ maps at the grid's resolution, enough for thumbnails."""
     from umat_al import io as images
-    from umat_al.infer import TiledPrediction, predict_tiled
-    from umat_al.uncertainty import mc_predict
+    from umat_al.infer import predict_tiled
 
     scan = images.read_scan(scan_path)
-    h, w = scan.size
-    if samples and pixels and max(h, w) <= tile and pixels < h * w:
-        mc = mc_predict(model, torch.from_numpy(scan.rgb), samples=samples, seed=seed, pixels=pixels)
-        sig = {k: np.asarray(v, np.float32)[None] for k, v in mc.sigma_maps.items() if not k.endswith("_mean")}
-        return scan, TiledPrediction(maps=np.asarray(mc.prediction, np.float32), sigma=sig,
-                                     sigma_brdf_map=np.asarray(mc.sigma_brdf_map, np.float32)[None],
-                                     sigma_brdf=float(mc.sigma_brdf),
-                                     sigma_means={k: float(v.mean()) for k, v in sig.items()},
-                                     timings=dict(mc.timings))
     return scan, predict_tiled(model, scan.rgb, tile=tile, overlap=min(overlap, tile // 4), samples=samples,
-                               seed=seed)
+                               seed=seed, pixels=pixels or None)
 
 
 def store_value(x: float | None) -> float:

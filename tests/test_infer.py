@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from umat_al.errors import UmatError
-from umat_al.infer import blend_window, predict_tiled, relight, tile_starts
+from umat_al.infer import blend_window, owners, predict_tiled, relight, tile_starts
 from umat_al.model import build_generator
-from umat_al.uncertainty import mc_predict
+from umat_al.uncertainty import gather_pixels, mc_predict, stratified_pixels
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +115,70 @@ def test_single_tile_sigma_is_mc_predict(model, scans):
     mc = mc_predict(model, torch.from_numpy(scan), samples=5, seed=3)
     assert pred.sigma_brdf == pytest.approx(mc.sigma_brdf, rel=1e-6)
     assert np.allclose(pred.sigma["roughness"][0], mc.sigma_maps["roughness"].numpy(), atol=1e-7)
+
+
+class PixelNoise(torch.nn.Module):
+    """A Sampler whose samples spread at each pixel by an amount set by that pixel alone (its
+    value), the same in every tile and every chunking: sample j is base + c_j · spread(pixel),
+    c_j fixed.  Any pixel's σ is then known exactly, wherever it is sampled from."""
+
+    def trunk(self, x):
+        return [x]
+
+    def heads(self, feats, *, sample):
+        f = feats[0]
+        c = torch.linspace(-1.0, 1.0, f.shape[0]).view(-1, 1, 1, 1) if sample else torch.zeros(f.shape[0], 1, 1, 1)
+        n = torch.cat([0.3 * c * f[:, :1], 0.2 * c * f[:, 1:2], torch.ones_like(f[:, :1])], dim=1)
+        return torch.cat([torch.nn.functional.normalize(n, dim=1), 0.3 + 0.2 * c * f[:, 2:3] + 0.2 * f[:, :1],
+                          0.4 + 0.1 * c * f[:, 1:2]], dim=1)
+
+    def forward(self, x):
+        return self.heads(self.trunk(x), sample=False)
+
+
+@pytest.mark.parametrize("shape, tile, overlap", [((100, 76), 32, 8), ((64, 64), 64, 8), ((40, 130), 48, 20)])
+def test_tiled_pixel_subset_samples_each_grid_pixel_once(shape, tile, overlap):
+    scan = torch.rand(3, *shape, generator=torch.Generator().manual_seed(1)).numpy()
+    full = predict_tiled(PixelNoise(), scan, tile=tile, overlap=overlap, samples=6, chunk=6)
+    sub = predict_tiled(PixelNoise(), scan, tile=tile, overlap=overlap, samples=6, chunk=6, pixels=300)
+    grid = stratified_pixels(*shape, 300)
+    assert torch.equal(sub.pixel_index, grid) and sub.sigma_brdf_map.shape == (1, *grid.shape)
+    # every pixel's σ is its own, so the subset is exactly the full σ map read at the grid's pixels
+    for name, value in sub.sigma.items():
+        expected = gather_pixels(torch.from_numpy(full.sigma[name]), grid).numpy()
+        assert np.allclose(value, expected, atol=1e-5), name
+    assert np.allclose(sub.sigma_brdf_map, gather_pixels(torch.from_numpy(full.sigma_brdf_map), grid).numpy(),
+                       atol=1e-4)
+    assert sub.sigma_brdf == pytest.approx(float(sub.sigma_brdf_map.mean()), rel=1e-5)
+    assert np.allclose(sub.maps, full.maps, atol=1e-6)  # the maps are full size either way
+
+
+def test_each_coordinate_is_owned_by_a_tile_that_contains_it():
+    for length, tile, overlap in [(100, 32, 8), (130, 48, 20), (64, 64, 0), (1000, 256, 32)]:
+        starts = tile_starts(length, min(tile, length), overlap)
+        coords = torch.arange(length)
+        own = owners(coords, starts, min(tile, length))
+        begin = torch.tensor(starts)[own]
+        assert bool(((coords >= begin) & (coords < begin + min(tile, length))).all())
+        assert own.diff().ge(0).all() and set(own.tolist()) == set(range(len(starts)))
+
+
+def test_one_tile_with_a_pixel_subset_is_mc_predict(model, scans):
+    scan = np.ascontiguousarray(scans[0][:, :64, :64])
+    pred = predict_tiled(model, scan, tile=64, samples=5, seed=3, pixels=500)
+    mc = mc_predict(model, torch.from_numpy(scan), samples=5, seed=3, pixels=500)
+    assert pred.sigma_brdf == pytest.approx(mc.sigma_brdf, rel=1e-5)
+    assert np.allclose(pred.sigma["roughness"][0], mc.sigma_maps["roughness"].numpy(), atol=1e-6)
+
+
+def test_big_scan_ranking_by_pixel_subset_matches_every_pixel(model, scans):
+    """Spearman of σ_BRDF (subset vs every pixel) over scans tiled 2×2: the order is what scoring uses."""
+    from scipy.stats import spearmanr
+
+    picks = [scans[0], scans[1], np.ascontiguousarray(np.roll(scans[0], 37, axis=1)), 0.6 * scans[1], 0.3 + 0.5 * scans[0]]
+    full = [predict_tiled(model, s, tile=64, overlap=16, samples=8).sigma_brdf for s in picks]
+    sub = [predict_tiled(model, s, tile=64, overlap=16, samples=8, pixels=2048).sigma_brdf for s in picks]
+    assert spearmanr(full, sub).statistic >= 0.9, (full, sub)
 
 
 def test_bad_input_is_refused(model):

@@ -35,6 +35,7 @@ class TiledPrediction:
     sigma_brdf: float | None = None
     sigma_means: dict[str, float] | None = None  # name -> mean σ over pixels
     timings: dict[str, float] = field(default_factory=dict)
+    pixel_index: torch.Tensor | None = None  # (gh,gw) flat indices of the σ grid (pixels=); None: every pixel
 
 
 def tile_starts(length: int, tile: int, overlap: int) -> list[int]:
@@ -75,15 +76,28 @@ def _as_tensor(scan_rgb) -> torch.Tensor:
     return x
 
 
+def owners(coords: torch.Tensor, starts: list[int], tile: int) -> torch.Tensor:
+    """Which tile (index into `starts`) owns each coordinate: the boundary between neighbouring
+    tiles is the middle of their overlap, so every coordinate lies inside its owner."""
+    bounds = torch.tensor([(a + tile + b) // 2 for a, b in zip(starts, starts[1:])], dtype=coords.dtype)
+    return torch.bucketize(coords, bounds, right=True)
+
+
 def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap: int = 64,
                   samples: int = 0, batch: int = 1, seed: int | None = 0,
-                  chunk: int | None = None) -> TiledPrediction:
+                  chunk: int | None = None, pixels: int | None = None, pixel_seed: int = 0) -> TiledPrediction:
     """Maps of a whole scan (3,H,W) predicted tile by tile; σ too when `samples` > 0.
 
     `overlap` is capped at tile // 2.  `batch` tiles go through the network at once (the peak
     memory is about `batch` times one tile's activations: ~1 GB for a 512² tile of the paper
     preset).  `seed` fixes the MC-Dropout masks (tile k uses seed + k), so a repeated call
     gives the same σ.  `chunk` is passed to mc_predict (how many samples run at once).
+
+    `pixels` (with `samples`): σ only at `stratified_pixels(H, W, pixels, seed=pixel_seed)`,
+    the image's grid, each grid pixel sampled by the one tile that owns it (`owners`): the
+    heads run N times on those pixels only, so σ costs about one forward per tile instead of
+    ~N/2.  The σ fields are then (1,gh,gw) on that grid (`pixel_index`); the maps stay full size.
+    An image that is one tile gets exactly `mc_predict(..., pixels=pixels)`.
     """
     if tile < 8 or overlap < 0:
         raise UmatError(f"tile must be >= 8 and overlap >= 0; got tile={tile}, overlap={overlap}")
@@ -94,7 +108,16 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
     x = _as_tensor(scan_rgb)
     _, height, width = x.shape
     th, tw = min(tile, height), min(tile, width)
-    boxes = [(t, l) for t in tile_starts(height, tile, overlap) for l in tile_starts(width, tile, overlap)]
+    rows, cols = tile_starts(height, tile, overlap), tile_starts(width, tile, overlap)
+    boxes = [(t, l) for t in rows for l in cols]
+    grid = None
+    if samples > 0 and pixels is not None and pixels < height * width:
+        from umat_al.uncertainty import stratified_pixels
+
+        grid = stratified_pixels(height, width, pixels, seed=pixel_seed)
+        gy, gx = grid // width, grid % width
+        owner = owners(gy, rows, th) * len(cols) + owners(gx, cols, tw)  # box index of each grid pixel
+        on_grid: dict[str, torch.Tensor] = {}
     acc = {"maps": torch.zeros(5, height, width)}
     weight = torch.zeros(1, height, width)
 
@@ -125,20 +148,35 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
 
                 for k, (t, l) in enumerate(boxes):
                     t1 = time.perf_counter()
+                    win = blend_window(t, l, th, tw, height, width, overlap)
+                    mine = None
+                    if grid is not None:
+                        mine = owner == k
+                        if not bool(mine.any()):  # a tile whose share of the grid is empty
+                            add("maps", model(x[None, :, t:t + th, l:l + tw])[0], t, l, win)
+                            weight[:, t:t + th, l:l + tw] += win
+                            model_s += time.perf_counter() - t1
+                            continue
+                    local = None if mine is None else ((gy[mine] - t) * tw + gx[mine] - l)[None]
                     mc = mc_predict(model, x[:, t:t + th, l:l + tw], samples=samples,
-                                    seed=None if seed is None else seed + k,
+                                    seed=None if seed is None else seed + k, index=local,
                                     **({} if chunk is None else {"chunk": chunk}))
                     model_s += time.perf_counter() - t1
-                    win = blend_window(t, l, th, tw, height, width, overlap)
                     add("maps", torch.as_tensor(mc.prediction), t, l, win)
-                    for name, s in mc.sigma_maps.items():
-                        add(f"sigma.{name}", torch.as_tensor(s), t, l, win)
-                    add("sigma_brdf", torch.as_tensor(mc.sigma_brdf_map), t, l, win)
                     weight[:, t:t + th, l:l + tw] += win
+                    sigmas = {**{f"sigma.{n}": v for n, v in mc.sigma_maps.items()}, "sigma_brdf": mc.sigma_brdf_map}
+                    for name, value in sigmas.items():
+                        value = torch.as_tensor(value).float()
+                        if mine is None:
+                            add(name, value, t, l, win)
+                        else:
+                            on_grid.setdefault(name, torch.zeros(grid.shape))[mine] = value.reshape(-1)
     finally:
         model.train(was_training)
     for v in acc.values():
         v /= weight
+    if grid is not None:
+        acc.update({name: v[None] for name, v in on_grid.items()})
     maps = acc.pop("maps")
     maps[:3] /= maps[:3].norm(dim=0, keepdim=True).clamp_min(1e-6)
     out = TiledPrediction(maps=maps.numpy(), timings={
@@ -149,6 +187,7 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
         out.sigma_means = {k: float(v.mean()) for k, v in out.sigma.items()}
         out.sigma_brdf_map = acc["sigma_brdf"].numpy()
         out.sigma_brdf = float(acc["sigma_brdf"].double().mean())
+        out.pixel_index = grid
     out.timings["total_s"] = time.perf_counter() - t0
     return out
 

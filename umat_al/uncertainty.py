@@ -261,14 +261,17 @@ def _check_pixelwise(model: Sampler, feats: list[torch.Tensor], expected: torch.
 
 def mc_predict(model: Sampler, x: torch.Tensor, *, samples: int = SAMPLES, chunk: int | None = None,
                seed: int | None = None, pixels: int | None = None, pixel_seed: int = 0,
-               pairs: torch.Tensor = LIGHT_VIEW_PAIRS, eps: float = EPS) -> McPrediction:
+               pairs: torch.Tensor = LIGHT_VIEW_PAIRS, eps: float = EPS,
+               index: torch.Tensor | None = None) -> McPrediction:
     """MC Dropout for one scan x (3,H,W) or (1,3,H,W): trunk once, heads `samples` times.
 
     `chunk` samples go through the heads per call (default: as many as HEAD_BYTES allows).
     `seed` seeds dropout in a forked RNG (the global RNG is left as it was); None uses the global RNG.
     `pixels`: sample the heads only at `stratified_pixels(H, W, pixels, seed=pixel_seed)` (the
     heads are pixel-wise MLPs, which is checked on the deterministic output); every σ is then over
-    that grid and its maps are (gh, gw).  The deterministic `prediction` is always full size.
+    that grid and its maps are (gh, gw).  `index` gives the pixels instead: flat indices into H×W,
+    of shape (gh, gw) (a tile's share of a larger grid is (1, k)).  The deterministic
+    `prediction` is always full size.
     """
     if samples < 1:
         raise ValueError(f"mc_predict: samples must be >= 1, got {samples}")
@@ -279,9 +282,12 @@ def mc_predict(model: Sampler, x: torch.Tensor, *, samples: int = SAMPLES, chunk
         feats = model.trunk(x)
         prediction = model.heads(feats, sample=False)[0]
         t_trunk = _clock(x.device)
-        index = None
-        if pixels is not None and pixels < height * width:
+        if index is None and pixels is not None and pixels < height * width:
             index = stratified_pixels(height, width, pixels, seed=pixel_seed)
+        if index is not None:
+            if index.ndim != 2 or index.numel() < 1:
+                raise ValueError(f"mc_predict: index must be (gh, gw) with at least one pixel, "
+                                 f"got {tuple(index.shape)}")
             feats = [gather_pixels(f, index) for f in feats]
             _check_pixelwise(model, feats, gather_pixels(prediction, index))
         if chunk is None:
