@@ -269,6 +269,7 @@ def experiment_data(cat: Catalog, name: str, campaigns: list[str]) -> dict[str, 
     result = beats(series)
     data = {"experiment": name, "catalog": cat.url, "pool": n_pool, "test": n_test, "strategies": facts,
             "series": series, "table": table, "beats_random": result,
+            "diverse_vs_topk": beats(series, method="sigma_brdf_diverse", baseline=METHOD),
             "same_cold_start": len(set(colds)) <= 1 if colds else None,
             "finished": all(f["state"] == "done" and f["last_budget"] == max(f["budgets"]) for f in facts.values())}
     data["summary"] = _summary(data)

@@ -206,6 +206,29 @@ def test_beats_compares_only_budgets_both_reached():
     assert beats({"sigma_brdf": series["sigma_brdf"]}) is None
 
 
+def test_the_batch_aware_pick_is_compared_with_plain_top_k(experiment):
+    from pipelines import plots
+    from pipelines.experiment import JUDGED
+    from pipelines.report import render
+
+    cat, *_ = experiment
+    data = json.loads((runs_dir(cat) / "experiment-tiny" / "experiment_report.json").read_text())
+    assert data["diverse_vs_topk"] is None  # this experiment has no sigma_brdf_diverse campaign
+    html = (runs_dir(cat) / "experiment-tiny" / "experiment_report.html").read_text()
+    assert 'id="diverse-table"' not in html
+    # With one: a diverse series that trained on other materials at 50% and did better on L_BRDF
+    series = {**data["series"], "sigma_brdf_diverse": [
+        {**p, "train_set": "other", "test": {**p["test"], "l_brdf": p["test"]["l_brdf"] - 0.01}}
+        for p in data["series"]["sigma_brdf"]]}
+    b = beats(series, method="sigma_brdf_diverse", baseline="sigma_brdf")
+    assert b["budgets"] == [50, 100] and b["every_budget"]["l_brdf"] is True
+    html = render("experiment_report.html", d={**data, "diverse_vs_topk": b}, figure=None,
+                  metric_labels=plots.METRICS, judged=JUDGED)
+    table = html[html.index('id="diverse-table"'):]
+    table = table[:table.index("</table>")]
+    assert table.count('<span class="yes">yes</span>') >= 2 and "diverse vs top-k" in table
+
+
 def test_every_evaluated_round_has_its_report(experiment):
     """The rounds pipeline writes each round's report through pipelines.report: check them here,
     on a catalog the real pipeline built."""
