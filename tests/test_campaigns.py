@@ -116,6 +116,14 @@ def test_list_shows_state_round_and_budget(catalog):
     assert "scoring" in table and "0.25" in table
 
 
+def test_list_never_cuts_names_short_on_a_narrow_terminal(catalog):
+    create_campaign(catalog, "experiment-2026-sigma_brdf_diverse", strategy="sigma_brdf_diverse", preset="tiny",
+                    steps=5)
+    table = cli(catalog, "campaign", "list").output  # the test runner's terminal is 80 columns
+    assert "experiment-2026-sigma_brdf_diverse" in table and " sigma_brdf_diverse " in table
+    assert "…" not in table
+
+
 def test_get_campaign_needs_a_name_only_when_there_are_several(catalog):
     with catalog.session() as s:
         with pytest.raises(UnknownCampaign, match="campaign create"):

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
+from rich import box
+from rich.table import Column, Table
 
 from umat_al.cli import app
 from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
@@ -29,6 +30,21 @@ def _say(text: str) -> None:
 
 def _num(value, digits: int = 4) -> str:
     return f"{value:.{digits}g}" if isinstance(value, (int, float)) and value == value else "—"
+
+
+def _print_whole(table: Table) -> None:
+    """Print at the table's natural width, even past a narrow terminal's: every value whole
+    ("sigma_b…" tells a curator nothing); the terminal wraps the long lines."""
+    from rich.console import Console
+
+    need = console.measure(table, options=console.options.update_width(10_000)).maximum
+    (console if need <= console.width else Console(width=need)).print(table)
+
+
+def _name(header: str, values: list[str]) -> Column:
+    """A column of names (campaign, strategy, code) that a narrow terminal must not cut short
+    ("sigma_b…"): the other columns wrap first."""
+    return Column(header, no_wrap=True, min_width=max(map(len, values), default=1))
 
 
 def _value(text: str):
@@ -112,12 +128,14 @@ def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonO
     if not infos:
         _say("no campaigns yet; create one with `umat-al campaign create NAME`")
         return
-    table = Table("campaign", "strategy", "round", "budget %", "state", "labelled", "L_BRDF", "angular °")
-    for i in infos:
-        last = i.last_metrics or {}
-        table.add_row(i.name, i.strategy, "—" if i.round is None else str(i.round), _num(i.budget),
-                      i.state, f"{i.labeled}/{i.pool}", _num(last.get("l_brdf")), _num(last.get("angular_deg")))
-    console.print(table)
+    rows = [[i.name, i.strategy, "—" if i.round is None else str(i.round), _num(i.budget), i.state,
+             f"{i.labeled}/{i.pool}", _num((i.last_metrics or {}).get("l_brdf")),
+             _num((i.last_metrics or {}).get("angular_deg"))] for i in infos]
+    table = Table("campaign", "strategy", "round", "budget %", "state", "labelled", "L_BRDF", "angular °",
+                  box=box.SIMPLE_HEAD)
+    for row in rows:
+        table.add_row(*row)
+    _print_whole(table)
 
 
 @rounds.command("run")
@@ -167,12 +185,13 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     if as_json:
         console.print_json(json.dumps(st))
         return
-    table = Table("round", "budget %", "strategy", "state", "trained on", "L_BRDF", "angular °", "train s")
+    table = Table("round", "budget %", "strategy", "state", "trained on", "L_BRDF", "angular °", "train s",
+                  box=box.SIMPLE_HEAD)
     for r in st["rounds"]:
         table.add_row(str(r["index"]), _num(r["budget"]), r["strategy"], r["state"],
                       "—" if r["n_train"] is None else str(r["n_train"]), _num(r["l_brdf"]),
                       _num(r["angular_deg"]), _num(r["timings"].get("train_s"), 3))
-    console.print(table)
+    _print_whole(table)
     sel = st["selections"]
     _say(f"campaign {st['campaign']}: round {st['round']} {st['state']}"
                   f"{' (finished)' if st['campaign_done'] else ''}; labelled {st['labeled']}/{st['pool']}; "
@@ -218,7 +237,8 @@ def next_(campaign: CampaignOption = None,
     # Thumbnails are THUMBS/CODE.png: one folder, named under the table, leaves the reasons room.
     folders = {str(Path(i.thumbnail).parent) for i in items if i.thumbnail}
     shared = folders.pop() if len(folders) == 1 and all(i.thumbnail for i in items) else None
-    table = Table("rank", "code", "family", "σ_BRDF", "why", *([] if shared else ["thumbnail"]),
+    table = Table("rank", _name("code", [i.code for i in items]), "family", "σ_BRDF", "why",
+                  *([] if shared else ["thumbnail"]),
                   title=f"campaign {name}: measure next",
                   caption=f"thumbnails (scan | σ_BRDF map): {Path(shared) / 'CODE.png'}" if shared else None)
     for i in items:
