@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy import select
 
 from catalog.db import Catalog, init_catalog
@@ -40,6 +41,9 @@ Log = Callable[[str], None]
 METHOD, BASELINE = "sigma_brdf", "random"
 #: The metrics a strategy is judged on (pearson_sigma_lbrdf describes the model, not the picks).
 JUDGED = ("l_brdf", "angular_deg", "rough_l1", "spec_l1", "rough_rho", "spec_rho")
+#: Judged metrics that are means over the test materials: their difference gets a paired bootstrap CI.
+PAIRED = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
+BOOTSTRAP = 2000
 
 
 class ExperimentMismatch(UmatError):
@@ -206,6 +210,8 @@ def _series(cat: Catalog, names: list[str]) -> tuple[dict[str, dict], dict[str, 
             pts = [{"round": r.index, "budget": r.budget, "n_train": r.metrics.get("n_train"),
                     "train_set": _train_set(cat, camp.name, r.index),
                     "test": dict(r.metrics.get("test") or {}), "timings": dict(r.timings or {}),
+                    "per_material": {row["code"]: {k: row.get(k) for k in PAIRED}
+                                     for row in r.metrics.get("per_material") or []},
                     "report": f"../{camp.name}/round-{r.index}/report.html"}
                    for r in rounds if r.metrics]
             facts[camp.strategy] = {"campaign": camp.name, "budgets": list(camp.budgets), "preset": camp.preset,
@@ -228,11 +234,29 @@ def _train_set(cat: Catalog, campaign: str, index: int) -> str | None:
     return hashlib.sha256("\n".join(sorted(codes)).encode()).hexdigest()[:16]
 
 
+def paired_ci(mine: dict | None, theirs: dict | None, metric: str) -> dict[str, Any]:
+    """The 95% bootstrap interval of the mean per-material difference (mine − theirs) of `metric`
+    over the test materials both were evaluated on, resampling materials (seeded), and whether
+    it excludes 0 ("clear"): is the difference larger than which test materials happen to be
+    in the split would make it?  {} where there are no per-material values."""
+    codes = sorted(set(mine or {}) & set(theirs or {}))
+    d = np.array([mine[c][metric] - theirs[c][metric] for c in codes
+                  if mine[c].get(metric) is not None and theirs[c].get(metric) is not None], dtype=np.float64)
+    d = d[np.isfinite(d)]
+    if len(d) < 2:
+        return {}
+    rng = np.random.default_rng(0)
+    means = d[rng.integers(0, len(d), (BOOTSTRAP, len(d)))].mean(axis=1)
+    lo, hi = (float(v) for v in np.percentile(means, [2.5, 97.5]))
+    return {"diff": float(d.mean()), "ci": [lo, hi], "clear": bool(lo > 0 or hi < 0), "n": len(d)}
+
+
 def beats(series: dict[str, list[dict]], *, method: str = METHOD, baseline: str = BASELINE) -> dict[str, Any] | None:
     """At each budget both reached, whether `method` is better than `baseline` on each judged metric.
 
     A budget where both trained on the very same materials (the first: the shared cold start)
-    is shown but not judged; `every_budget` and `budgets` cover the others.
+    is shown but not judged; `every_budget` and `budgets` cover the others.  Cells of the
+    PAIRED metrics carry `paired_ci`: whether the difference is clear of test-split noise.
     """
     if method not in series or baseline not in series:
         return None
@@ -247,7 +271,8 @@ def beats(series: dict[str, list[dict]], *, method: str = METHOD, baseline: str 
             if x is None or y is None:
                 continue
             lower = plots.METRICS[m][1]
-            cells[m] = {"method": x, "baseline": y, "better": (x < y) if lower else (x > y)}
+            cells[m] = {"method": x, "baseline": y, "better": (x < y) if lower else (x > y),
+                        **paired_ci(a[budget].get("per_material"), b[budget].get("per_material"), m)}
         rows.append({"budget": budget, "same_training_set": same, "cells": cells})
     judged = [r for r in rows if not r["same_training_set"]]
     every = {m: all(r["cells"][m]["better"] for r in judged if m in r["cells"])

@@ -11,13 +11,14 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from sqlalchemy import func, select, update
 from typer.testing import CliRunner
 
 from catalog.db import init_catalog
 from catalog.models import Campaign, Family, Material, Round, Selection
-from pipelines.experiment import ExperimentConfig, beats, run_experiment
+from pipelines.experiment import ExperimentConfig, beats, paired_ci, run_experiment
 from pipelines.importing import import_scans
 from pipelines.workspace import round_dir, runs_dir
 from umat_al.cli import app
@@ -227,6 +228,32 @@ def test_the_batch_aware_pick_is_compared_with_plain_top_k(experiment):
     table = html[html.index('id="diverse-table"'):]
     table = table[:table.index("</table>")]
     assert table.count('<span class="yes">yes</span>') >= 2 and "diverse vs top-k" in table
+
+
+def test_a_difference_is_clear_only_when_it_outgrows_the_test_split_noise():
+    rng = np.random.default_rng(3)
+    base = {f"m{i}": {"l_brdf": float(v)} for i, v in enumerate(rng.uniform(0.2, 0.4, 28))}
+    shifted = {c: {"l_brdf": v["l_brdf"] - 0.02} for c, v in base.items()}  # better on every material
+    noisy = {c: {"l_brdf": v["l_brdf"] + float(e)} for (c, v), e in zip(base.items(), rng.normal(0, 0.05, 28))}
+    clear = paired_ci(shifted, base, "l_brdf")
+    assert clear["clear"] and clear["diff"] == pytest.approx(-0.02) and clear["ci"][1] < 0 and clear["n"] == 28
+    vague = paired_ci(noisy, base, "l_brdf")
+    assert vague["ci"][0] < vague["diff"] < vague["ci"][1]
+    assert vague["clear"] == (vague["ci"][0] > 0 or vague["ci"][1] < 0)
+    assert not paired_ci(base, base, "l_brdf")["clear"]
+    assert paired_ci({}, base, "l_brdf") == {} and paired_ci(None, base, "l_brdf") == {}
+    series = {"sigma_brdf": [{"budget": 20, "train_set": "a", "test": {"l_brdf": 0.28}, "per_material": shifted}],
+              "random": [{"budget": 20, "train_set": "b", "test": {"l_brdf": 0.30}, "per_material": base}]}
+    cell = beats(series)["rows"][0]["cells"]["l_brdf"]
+    assert cell["better"] and cell["clear"] and cell["ci"] == clear["ci"]
+
+
+def test_the_report_says_whether_each_verdict_is_clear_of_noise(experiment):
+    cat, *_ = experiment
+    data = json.loads((runs_dir(cat) / "experiment-tiny" / "experiment_report.json").read_text())
+    for row in data["beats_random"]["rows"]:
+        assert {"diff", "ci", "clear", "n"} <= set(row["cells"]["l_brdf"])  # per-material values reach it
+        assert row["cells"]["l_brdf"]["n"] == len(TEST_FAMILIES)
 
 
 def test_every_evaluated_round_has_its_report(experiment):
