@@ -219,7 +219,8 @@ def test_the_batch_aware_pick_is_compared_with_plain_top_k(experiment):
     assert 'id="diverse-table"' not in html
     # With one: a diverse series that trained on other materials at 50% and did better on L_BRDF
     series = {**data["series"], "sigma_brdf_diverse": [
-        {**p, "train_set": "other", "test": {**p["test"], "l_brdf": p["test"]["l_brdf"] - 0.01}}
+        {**p, "train_set": "other", "test": {**p["test"], "l_brdf": p["test"]["l_brdf"] - 0.01},
+         "per_material": {c: {**v, "l_brdf": v["l_brdf"] - 0.01} for c, v in p["per_material"].items()}}
         for p in data["series"]["sigma_brdf"]]}
     b = beats(series, method="sigma_brdf_diverse", baseline="sigma_brdf")
     assert b["budgets"] == [50, 100] and b["every_budget"]["l_brdf"] is True
@@ -228,6 +229,8 @@ def test_the_batch_aware_pick_is_compared_with_plain_top_k(experiment):
     table = html[html.index('id="diverse-table"'):]
     table = table[:table.index("</table>")]
     assert table.count('<span class="yes">yes</span>') >= 2 and "diverse vs top-k" in table
+    # L_BRDF is lower on every material: clear; the angular error is the same: within noise
+    assert table.count("clear: Δ") == 2 and "within noise: Δ 0" in table
 
 
 def test_a_difference_is_clear_only_when_it_outgrows_the_test_split_noise():
