@@ -111,14 +111,14 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
     """Table-2 metrics, L_BRDF, artifact rate and Pearson(σ_BRDF, L_BRDF) over the test split."""
     import torch
 
-    from umat_al import io as images
+    from umat_al import mapio
     from umat_al import metrics as M
 
     rows, flags = [], []
     for code, family, scan_path, maps_path in test:
         scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
                               pixels=pixels)
-        gt = torch.from_numpy(images.read_maps(maps_path).to_array())
+        gt = torch.from_numpy(mapio.read_maps(maps_path).to_array())
         est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
         t2 = M.table2(gt, est)
         flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))

@@ -23,6 +23,7 @@ from catalog.models import Scan as ScanRow
 from catalog.splits import assign_splits
 from catalog.store import sha256_file
 from umat_al import io
+from umat_al import mapio
 from umat_al.errors import BadManifest, UmatError
 
 SCAN_SUFFIXES = {".tif", ".tiff", ".png", ".jpg", ".jpeg", ".exr"}
@@ -267,8 +268,8 @@ def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: P
             continue
         mid = mats[it.code][0]
         try:
-            stack = io.read_maps(it.path)
-            files = io.map_files(it.path)
+            stack = mapio.read_maps(it.path)
+            files = mapio.map_files(it.path)
         except UmatError as e:
             rejected.append((it.where, str(e)))
             continue

@@ -27,7 +27,7 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from pipelines import plots
 from pipelines.campaigns import get_campaign, pool
 from pipelines.rounds import COLD_START, next_budget
-from pipelines.workspace import round_dir, runs_dir
+from pipelines.workspace import round_dir
 from umat_al.errors import UmatError
 
 TEMPLATES = Path(__file__).parent / "templates"

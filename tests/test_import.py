@@ -87,12 +87,12 @@ def test_import_scans_by_family_from_folder(db, library, tmp_path):
 
 
 def test_per_map_png_measurements(db, library, tmp_path):
-    from umat_al import io
+    from umat_al import mapio
 
     assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
     row = next(csv.DictReader(open(library)))
-    stack = io.read_maps(library.parent / row["maps"])
-    written = io.write_maps(tmp_path / f"{row['code']}.png", stack)
+    stack = mapio.read_maps(library.parent / row["maps"])
+    written = mapio.write_maps(tmp_path / f"{row['code']}.png", stack)
     assert len(written) == 3
     r = cli("import", "measurements", *map(str, written), db=db)
     assert r.exit_code == 0 and "1 added" in r.output, r.output

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from catalog.db import open_catalog
 from catalog.models import Event, Material, Measurement, Scan
 from umat_al import io
+from umat_al import mapio
 from umat_al.cli import app
 from umat_al.maps import MapStack
 
@@ -175,11 +176,11 @@ def measurement_unknown_code(lib, rows):
 
 
 def measurement_size_mismatch(lib, rows):
-    stack = io.read_maps(lib / rows[0]["maps"])
+    stack = mapio.read_maps(lib / rows[0]["maps"])
     small = MapStack(stack.normals[:, :32, :32], stack.roughness[:, :32, :32], stack.specular[:, :32, :32])
     p = lib / "small" / f"{rows[0]['code']}.exr"
     p.parent.mkdir()
-    io.write_maps(p, small)
+    mapio.write_maps(p, small)
     return ["measurements", str(p)], "32x32"
 
 
@@ -192,7 +193,7 @@ def _raw_exr(path, arr):
 
 
 def measurement_not_unit(lib, rows):
-    arr = io.read_maps(lib / rows[0]["maps"]).to_array()
+    arr = mapio.read_maps(lib / rows[0]["maps"]).to_array()
     arr[0:3] *= 0.5
     p = lib / "bad_n" / f"{rows[0]['code']}.exr"
     p.parent.mkdir()
@@ -201,7 +202,7 @@ def measurement_not_unit(lib, rows):
 
 
 def measurement_out_of_range(lib, rows):
-    arr = io.read_maps(lib / rows[1]["maps"]).to_array()
+    arr = mapio.read_maps(lib / rows[1]["maps"]).to_array()
     arr[3, 0, 0] = 1.7
     p = lib / "bad_r" / f"{rows[1]['code']}.exr"
     p.parent.mkdir()
@@ -212,7 +213,7 @@ def measurement_out_of_range(lib, rows):
 def measurement_missing_channel(lib, rows):
     import OpenEXR
 
-    arr = io.read_maps(lib / rows[2]["maps"]).to_array()
+    arr = mapio.read_maps(lib / rows[2]["maps"]).to_array()
     p = lib / "bad_c" / f"{rows[2]['code']}.exr"
     p.parent.mkdir()
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
@@ -221,9 +222,9 @@ def measurement_missing_channel(lib, rows):
 
 
 def measurement_missing_sibling(lib, rows):
-    stack = io.read_maps(lib / rows[3]["maps"])
+    stack = mapio.read_maps(lib / rows[3]["maps"])
     (lib / "pngs").mkdir()
-    written = io.write_maps(lib / "pngs" / f"{rows[3]['code']}.png", stack)
+    written = mapio.write_maps(lib / "pngs" / f"{rows[3]['code']}.png", stack)
     spec = next(p for p in written if p.stem.endswith("_specular"))
     spec.unlink()
     return ["measurements", str(written[0])], "specular"

@@ -8,6 +8,7 @@ import OpenImageIO as oiio
 import pytest
 
 from umat_al import io
+from umat_al import mapio
 from umat_al.errors import BadMaps, ImageTooLarge
 from umat_al.maps import CHANNELS, MapStack
 
@@ -210,11 +211,11 @@ def stack(h: int = 20, w: int = 28) -> MapStack:
 @pytest.mark.parametrize("half", [False, True])
 def test_maps_exr_round_trip(tmp_path, half):
     ref = stack()
-    (path,) = io.write_maps(tmp_path / "m.exr", ref, half=half)
-    back = io.read_maps(path)
+    (path,) = mapio.write_maps(tmp_path / "m.exr", ref, half=half)
+    back = mapio.read_maps(path)
     atol = 2e-3 if half else 1e-6
     assert np.allclose(back.to_array(), ref.to_array(), atol=atol)
-    assert io.map_files(path) == [path]
+    assert mapio.map_files(path) == [path]
     exr = OpenEXR.File(str(path), separate_channels=True)
     chans = exr.channels()
     assert set(chans) == set(CHANNELS)
@@ -224,40 +225,40 @@ def test_maps_exr_round_trip(tmp_path, half):
 @pytest.mark.parametrize("ext", ["png", "tif", "tiff"])
 def test_maps_per_file_round_trip(tmp_path, ext):
     ref = stack()
-    written = io.write_maps(tmp_path / f"m.{ext}", ref)
+    written = mapio.write_maps(tmp_path / f"m.{ext}", ref)
     assert [p.name for p in written] == [f"m_normal.{ext}", f"m_roughness.{ext}", f"m_specular.{ext}"]
     for p in written:
         inp = oiio.ImageInput.open(str(p))
         assert str(inp.spec().format) == "uint16"
         inp.close()
     for start in [tmp_path / f"m.{ext}", *written]:  # any one of the files finds its siblings
-        assert io.map_files(start) == written
-        back = io.read_maps(start)
+        assert mapio.map_files(start) == written
+        back = mapio.read_maps(start)
         assert np.allclose(back.to_array(), ref.to_array(), atol=1e-4)
 
 
 def test_normals_encoding_and_plus_y_up(tmp_path):
     ref = stack()
-    normal_png = io.write_maps(tmp_path / "m.png", ref)[0]
+    normal_png = mapio.write_maps(tmp_path / "m.png", ref)[0]
     inp = oiio.ImageInput.open(str(normal_png))
     rgb = inp.read_image(0, 0, 0, 3, "float").transpose(2, 0, 1)
     inp.close()
     assert np.abs(rgb - (ref.normals + 1) / 2).max() <= TOL[16]
     # the left column is tilted up the image: n_y > 0, stored green > 0.5, same rows (no flip)
     assert ref.normals[1, :, 0].min() > 0.3 and rgb[1, :, 0].min() > 0.65
-    assert io.read_maps(normal_png).normals[1, :, 0].min() > 0.3
+    assert mapio.read_maps(normal_png).normals[1, :, 0].min() > 0.3
 
 
 def test_read_maps_normalises(tmp_path):
     ref = stack()
     slightly_long = MapStack(ref.normals * 1.01, ref.roughness, ref.specular)
-    (path,) = io.write_maps(tmp_path / "m.exr", slightly_long)
-    norm = np.linalg.norm(io.read_maps(path).normals, axis=0)
+    (path,) = mapio.write_maps(tmp_path / "m.exr", slightly_long)
+    norm = np.linalg.norm(mapio.read_maps(path).normals, axis=0)
     assert np.abs(norm - 1).max() < 1e-5
 
 
 def test_check_same_size(tmp_path):
     scan = io.read_scan(io.write_scan(tmp_path / "s.png", ramp(20, 28)))
-    io.check_same_size(scan, stack(20, 28), source="m1")
+    mapio.check_same_size(scan, stack(20, 28), source="m1")
     with pytest.raises(BadMaps, match=r"m1: scan s.png is 28x20 but its maps are 16x20"):
-        io.check_same_size(scan, stack(20, 16), source="m1")
+        mapio.check_same_size(scan, stack(20, 16), source="m1")

@@ -8,6 +8,7 @@ import OpenImageIO as oiio
 import pytest
 
 from umat_al import io
+from umat_al import mapio
 from umat_al.errors import BadMaps, ImageTooLarge, UmatError, UnreadableImage, UnwritableImage
 from umat_al.maps import CHANNELS, MapStack
 
@@ -128,7 +129,7 @@ def hdr_exr(tmp_path):
 
 
 def maps_exr_as_scan(tmp_path):
-    (path,) = io.write_maps(tmp_path / "maps.exr", good_stack())
+    (path,) = mapio.write_maps(tmp_path / "maps.exr", good_stack())
     return path, "expected R, G, B"
 
 
@@ -228,32 +229,32 @@ def maps_png_named_exr(tmp_path):
 
 
 def maps_missing_sibling(tmp_path):
-    written = io.write_maps(tmp_path / "m.png", good_stack())
+    written = mapio.write_maps(tmp_path / "m.png", good_stack())
     written[2].unlink()
     return written[0], BadMaps, written[0], "missing m_specular.png"
 
 
 def maps_sibling_other_size(tmp_path):
-    written = io.write_maps(tmp_path / "m.tif", good_stack())
-    io.write_maps(tmp_path / "small.tif", good_stack(8, 8))
+    written = mapio.write_maps(tmp_path / "m.tif", good_stack())
+    mapio.write_maps(tmp_path / "small.tif", good_stack(8, 8))
     (tmp_path / "small_roughness.tif").replace(written[1])
     return written[0], BadMaps, written[1], "is 8x8 but m_normal.tif is 16x16"
 
 
 def maps_colour_roughness(tmp_path):
-    written = io.write_maps(tmp_path / "m.png", good_stack())
+    written = mapio.write_maps(tmp_path / "m.png", good_stack())
     io.write_scan(written[1], rgb())
     return written[0], BadMaps, written[1], "channels that differ"
 
 
 def maps_gray_normals(tmp_path):
-    written = io.write_maps(tmp_path / "m.png", good_stack())
+    written = mapio.write_maps(tmp_path / "m.png", good_stack())
     oiio_write(written[0], np.full((16, 16, 1), 40000, np.uint16), "uint16")
     return written[1], BadMaps, written[0], "1 channel(s), expected RGB-encoded normals"
 
 
 def maps_normals_not_encoded(tmp_path):
-    written = io.write_maps(tmp_path / "m.png", good_stack())
+    written = mapio.write_maps(tmp_path / "m.png", good_stack())
     flat = np.zeros((16, 16, 3), np.uint16)
     flat[..., 2] = 65535  # n = (0,0,1) stored raw instead of (0.5,0.5,1)
     oiio_write(written[0], flat, "uint16")
@@ -266,7 +267,7 @@ def maps_wrong_suffix(tmp_path):
 
 
 def maps_too_large(tmp_path):
-    (path,) = io.write_maps(tmp_path / "m.exr", good_stack(32, 32))
+    (path,) = mapio.write_maps(tmp_path / "m.exr", good_stack(32, 32))
     return path, ImageTooLarge, path, "over the limit of 1000"
 
 
@@ -280,7 +281,7 @@ def test_bad_maps(tmp_path, monkeypatch, case):
     path, kind, named, words = case(tmp_path)
     monkeypatch.setenv(io.MAX_PIXELS_ENV, "1000")
     with pytest.raises(kind) as err:
-        io.read_maps(path)
+        mapio.read_maps(path)
     assert str(named) in str(err.value)
     assert words in str(err.value)
 
@@ -288,7 +289,7 @@ def test_bad_maps(tmp_path, monkeypatch, case):
 def test_size_mismatch_between_scan_and_maps(tmp_path):
     scan = io.read_scan(io.write_scan(tmp_path / "s.tif", rgb(16, 24)))
     with pytest.raises(BadMaps) as err:
-        io.check_same_size(scan, good_stack(16, 16), source="m-0001 (s.tif, m.exr)")
+        mapio.check_same_size(scan, good_stack(16, 16), source="m-0001 (s.tif, m.exr)")
     assert "m-0001 (s.tif, m.exr)" in str(err.value) and "24x16" in str(err.value) and "16x16" in str(err.value)
 
 
@@ -296,5 +297,5 @@ def test_write_maps_refuses_an_invalid_stack(tmp_path):
     bad = good_stack()
     bad = MapStack(bad.normals * 2, bad.roughness, bad.specular)
     with pytest.raises(BadMaps, match="m.exr"):
-        io.write_maps(tmp_path / "m.exr", bad)
+        mapio.write_maps(tmp_path / "m.exr", bad)
     assert list(tmp_path.iterdir()) == []

@@ -77,9 +77,9 @@ def test_predict_writes_maps_sigma_renders_and_result(run, library, tmp_path):
         assert on_disk["sigma_brdf"] == result["sigma_brdf"] and on_disk["model"]["step"] >= 4
         assert set(on_disk["sigma"]) == {"normals", "roughness", "specular"}
         assert on_disk["timings"]["total_s"] > 0 and on_disk["model"]["generator_sha256"]
-    from umat_al import io
+    from umat_al import mapio
 
-    maps = io.read_maps(tmp_path / "pred" / scans[0].stem / "maps.exr")
+    maps = mapio.read_maps(tmp_path / "pred" / scans[0].stem / "maps.exr")
     assert maps.size == (64, 64)
 
 

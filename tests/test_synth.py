@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from umat_al import io
+from umat_al import mapio
 from umat_al.cli import app
 from umat_al.errors import OutputNotEmpty, UnknownFamily
 from umat_al.synth import FAMILIES, generate_material, write_library
@@ -155,7 +156,7 @@ def test_library_files_read_back_with_io(library):
     row = list(csv.DictReader(manifest.open()))[5]
     scan = io.read_scan(manifest.parent / row["scan"])
     assert scan.rgb.shape == (3, 48, 48) and scan.ppi == pytest.approx(1000.0) and scan.bit_depth == 16
-    maps = io.read_maps(manifest.parent / row["maps"])
+    maps = mapio.read_maps(manifest.parent / row["maps"])
     meta = json.loads((manifest.parent / "synth.json").read_text())
     m = generate_material(row["family"], size=48, seed=material_seed(3, 5), ood=row["code"] in meta["ood_codes"])
     assert np.allclose(maps.to_array(), m.maps.to_array(), atol=1e-6)

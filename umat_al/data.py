@@ -2,7 +2,7 @@
 
 A pair comes from a library folder (``manifest.csv`` with ``code,family,scan,maps``, paths
 relative to the manifest, as ``umat-al synth`` writes it) or from an explicit list of
-``(scan_path, maps_path)``.  Images are read with `umat_al.io`, checked (same size, valid maps)
+``(scan_path, maps_path)``.  Images are read with `umat_al.io` and `umat_al.mapio`, checked (same size, valid maps)
 and kept in memory as float32 arrays: scan (3,H,W) linear RGB, maps (5,H,W) in
 `umat_al.maps.CHANNELS` order.
 
@@ -104,10 +104,11 @@ def holdout_split(pairs: Sequence[Pair], *, fraction: float = 0.1,
 def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(scan (3,H,W), maps (5,H,W), ppi) as float32, checked and with unit normals."""
     from umat_al import io
+    from umat_al import mapio
 
     scan = io.read_scan(pair.scan)
-    stack = io.read_maps(pair.maps)
-    io.check_same_size(scan, stack, source=f"{pair.code} ({pair.scan.name}, {pair.maps.name})")
+    stack = mapio.read_maps(pair.maps)
+    mapio.check_same_size(scan, stack, source=f"{pair.code} ({pair.scan.name}, {pair.maps.name})")
     stack = stack.validate(str(pair.maps)).normalised()
     rgb = np.ascontiguousarray(scan.rgb, dtype=np.float32)
     return rgb, np.ascontiguousarray(stack.to_array()), scan.ppi

@@ -248,6 +248,7 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
     from pathlib import Path
 
     from umat_al import io
+    from umat_al import mapio
     from umat_al.checkpoint import write_json_atomic
     from umat_al.maps import MapStack
 
@@ -256,7 +257,7 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stack = MapStack.from_array(pred.maps)
-    files = [p.name for p in io.write_maps(out / "maps.exr", stack)]
+    files = [p.name for p in mapio.write_maps(out / "maps.exr", stack)]
     for name, arr, srgb in (("scan", scan.rgb, True), ("normal", (stack.normals + 1) / 2, False),
                             ("roughness", stack.roughness, False), ("specular", stack.specular, False)):
         files.append(io.write_preview(out / f"{name}.png", arr, srgb=srgb).name)

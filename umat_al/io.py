@@ -1,4 +1,4 @@
-"""Image files in and out: scans (RGB), map stacks, previews (OpenImageIO; OpenEXR for map EXRs).
+"""Image files in and out: scans (RGB) and previews (OpenImageIO), and the OIIO plumbing `mapio` shares.
 
 Arrays are channel first, float32: a scan's `rgb` is (3,H,W) LINEAR RGB in [0,1] whatever the file
 held.  Every write goes to a temp file in the target's directory, then `os.replace`.
@@ -29,9 +29,7 @@ Channels: 1 (grayscale) and 2 are refused; RGBA drops alpha (colour as stored, n
 EXR scans need R, G, B channels.
 Float scans must be finite and in [0,1].  TIFF/JPEG Orientation tags are not applied.
 
-Map stacks (`read_maps`/`write_maps`): one EXR with channels normal.X/.Y/.Z, roughness.Y,
-specular.Y; or three files STEM_normal, STEM_roughness, STEM_specular (.png/.tif/.tiff, 16-bit,
-normals stored rgb = (n+1)/2, +Y up the image).  Colour tags of map files are ignored: they are data.
+Map stacks on disk are `umat_al.mapio`.
 """
 
 from __future__ import annotations
@@ -48,15 +46,13 @@ from typing import Callable, Iterator
 import numpy as np
 import OpenImageIO as oiio
 
-from umat_al.errors import BadMaps, ImageTooLarge, UmatError, UnreadableImage, UnwritableImage
-from umat_al.maps import CHANNELS, MAP_NAMES, MapStack
+from umat_al.errors import ImageTooLarge, UmatError, UnreadableImage, UnwritableImage
 
 DEFAULT_MAX_PIXELS: int = 32768 * 32768
 MAX_PIXELS_ENV = "UMAT_AL_MAX_PIXELS"
 
-_FORMATS = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".exr": "openexr"}
+FORMATS = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".exr": "openexr"}
 _BITS = {"tiff": (8, 16), "png": (8, 16), "jpeg": (8,), "openexr": (16, 32)}
-_MAP_SUFFIXES = (".png", ".tif", ".tiff")
 _BITS_OF_TYPE = {"uint8": 8, "int8": 8, "uint16": 16, "int16": 16, "half": 16, "uint32": 32, "int32": 32,
                  "float": 32, "double": 64}
 _PNG_COLOUR_CHUNKS = (b"sRGB", b"gAMA", b"iCCP", b"cICP")
@@ -159,7 +155,7 @@ def _ppi(spec: oiio.ImageSpec) -> float | None:
 
 # -- reading --------------------------------------------------------------------------------------
 
-def _pixel_limit(max_pixels: int | None) -> int:
+def pixel_limit(max_pixels: int | None) -> int:
     if max_pixels is not None:
         return int(max_pixels)
     env = os.environ.get(MAX_PIXELS_ENV, "").strip()
@@ -186,7 +182,7 @@ def _check_file(path: Path) -> None:
 
 
 @contextmanager
-def _opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
+def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
     """Open `path` with OIIO, refusing it from the header alone if it has more than `limit` pixels."""
     _check_file(path)
     config = oiio.ImageSpec()
@@ -204,7 +200,7 @@ def _opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
         inp.close()
 
 
-def _pixels(inp: oiio.ImageInput, path: Path, kind: str = "float") -> np.ndarray:
+def pixels(inp: oiio.ImageInput, path: Path, kind: str = "float") -> np.ndarray:
     """All channels as (H,W,C): float32 (integer types scaled to [0,1]), or `kind` ("uint8"...)."""
     spec = inp.spec()
     px = inp.read_image(0, 0, 0, spec.nchannels, kind)
@@ -248,7 +244,7 @@ def _check_float_values(arr: np.ndarray, path: Path, what: str) -> None:
 def read_scan(path: str | os.PathLike, *, max_pixels: int | None = None) -> Scan:
     """Read a TIFF/PNG/JPEG/EXR scan as linear RGB (see the module's colour rule)."""
     path = Path(path)
-    with _opened(path, _pixel_limit(max_pixels)) as inp:
+    with opened(path, pixel_limit(max_pixels)) as inp:
         spec = inp.spec()
         fmt = _format(inp, path)
         chans = _rgb_channels(spec, fmt, path)
@@ -257,9 +253,9 @@ def read_scan(path: str | os.PathLike, *, max_pixels: int | None = None) -> Scan
         encoding = _encoding(spec, fmt, bits, path)
         by_table = encoding == "srgb" and native in ("uint8", "uint16")  # 8/16-bit sRGB: a lookup, fast
         if by_table:
-            rgb = _srgb_table(bits)[_pixels(inp, path, native)[..., chans].transpose(2, 0, 1)]
+            rgb = _srgb_table(bits)[pixels(inp, path, native)[..., chans].transpose(2, 0, 1)]
         else:
-            rgb = np.ascontiguousarray(_pixels(inp, path)[..., chans].transpose(2, 0, 1), dtype=np.float32)
+            rgb = np.ascontiguousarray(pixels(inp, path)[..., chans].transpose(2, 0, 1), dtype=np.float32)
     if native in ("half", "float", "double"):
         _check_float_values(rgb, path, "scan")
     if encoding == "srgb" and not by_table:
@@ -270,11 +266,11 @@ def read_scan(path: str | os.PathLike, *, max_pixels: int | None = None) -> Scan
 
 # -- writing --------------------------------------------------------------------------------------
 
-def _format_for(path: Path, allowed: tuple[str, ...] = tuple(_FORMATS)) -> str:
+def _format_for(path: Path, allowed: tuple[str, ...] = tuple(FORMATS)) -> str:
     suffix = path.suffix.lower()
     if suffix not in allowed:
         raise ValueError(f"{path}: unknown image extension {path.suffix!r}; use one of {', '.join(allowed)}")
-    return _FORMATS[suffix]
+    return FORMATS[suffix]
 
 
 def _check_array(arr: np.ndarray, channels: tuple[int, ...], what: str) -> np.ndarray:
@@ -289,7 +285,7 @@ def _check_array(arr: np.ndarray, channels: tuple[int, ...], what: str) -> np.nd
     return arr
 
 
-def _quantise(arr: np.ndarray, bits: int, fmt: str) -> np.ndarray:
+def quantise(arr: np.ndarray, bits: int, fmt: str) -> np.ndarray:
     """(C,H,W) float in [0,1] -> (H,W,C) in the file's pixel type."""
     hwc = np.ascontiguousarray(arr.transpose(1, 2, 0))
     if fmt == "openexr":
@@ -305,7 +301,7 @@ def _file_mode() -> int:
     return 0o666 & ~mask
 
 
-def _atomic(path: Path, write: Callable[[str], None]) -> Path:
+def atomic(path: Path, write: Callable[[str], None]) -> Path:
     """Call write(temp_name) for a temp file beside `path`, then rename it over `path`."""
     if not path.parent.is_dir():
         raise UnwritableImage(f"{path}: directory {path.parent} does not exist")
@@ -324,17 +320,17 @@ def _atomic(path: Path, write: Callable[[str], None]) -> Path:
     return path
 
 
-def _write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -> Path:
+def write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -> Path:
     def write(tmp: str) -> None:
         out = oiio.ImageOutput.create(fmt)
         if out is None or not out.open(tmp, spec) or not out.write_image(pixels) or not out.close():
             why = (out.geterror() if out is not None else "") or oiio.geterror()
             raise UnwritableImage(f"{path}: could not write {fmt} ({_one_line(why)})")
 
-    return _atomic(path, write)
+    return atomic(path, write)
 
 
-def _spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:
+def oiio_spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:
     c, h, w = arr.shape
     pixel = {(8, False): "uint8", (16, False): "uint16", (16, True): "half", (32, True): "float"}
     return oiio.ImageSpec(w, h, c, pixel[bits, fmt == "openexr"])
@@ -353,7 +349,7 @@ def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi:
     if bits not in _BITS[fmt]:
         raise ValueError(f"{path}: {fmt} holds {' or '.join(map(str, _BITS[fmt]))} bits per channel, "
                          f"not {bits}; pass bits={_BITS[fmt][0]}")
-    spec = _spec(rgb, fmt, bits)
+    spec = oiio_spec(rgb, fmt, bits)
     if srgb:
         spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
     else:
@@ -371,7 +367,7 @@ def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi:
         spec.attribute("DateTime", datetime)
     if fmt == "jpeg":
         spec.attribute("Compression", "jpeg:95")
-    return _write_oiio(path, fmt, spec, _quantise(linear_to_srgb(rgb) if srgb else rgb, bits, fmt))
+    return write_oiio(path, fmt, spec, quantise(linear_to_srgb(rgb) if srgb else rgb, bits, fmt))
 
 
 def write_preview(path: str | os.PathLike, arr: np.ndarray, *, srgb: bool = True) -> Path:
@@ -382,127 +378,11 @@ def write_preview(path: str | os.PathLike, arr: np.ndarray, *, srgb: bool = True
     if arr.ndim != 3 or arr.shape[0] not in (1, 3):
         raise ValueError(f"preview array has shape {arr.shape}, expected (3, H, W) or (1, H, W)")
     arr = np.clip(np.nan_to_num(arr, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    spec = _spec(arr, "png", 8)
+    spec = oiio_spec(arr, "png", 8)
     if srgb:
         arr = linear_to_srgb(arr)
         spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")
-    return _write_oiio(path, "png", spec, _quantise(arr, 8, "png"))
+    return write_oiio(path, "png", spec, quantise(arr, 8, "png"))
 
 
 # -- map stacks -----------------------------------------------------------------------------------
-
-def _stem_of(path: Path) -> str:
-    stem = path.stem
-    for name in MAP_NAMES:
-        if stem.endswith(f"_{name}"):
-            return stem[: -len(name) - 1]
-    return stem
-
-
-def _map_paths(path: Path) -> list[Path]:
-    """Where write_maps puts the per-map files for `path` (STEM.png or STEM_normal.png...)."""
-    stem = _stem_of(path)
-    return [path.with_name(f"{stem}_{name}{path.suffix}") for name in MAP_NAMES]
-
-
-def map_files(path: str | os.PathLike) -> list[Path]:
-    """The file(s) holding the stack at `path`: the EXR itself, or the three per-map siblings."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".exr":
-        return [path]
-    if suffix not in _MAP_SUFFIXES:
-        raise BadMaps(f"{path}: map stacks are .exr files or per-map .png/.tif/.tiff files, not {path.suffix!r}")
-    found = []
-    for want in _map_paths(path):
-        tries = [want] + [want.with_suffix(s) for s in _MAP_SUFFIXES if s != want.suffix.lower()]
-        hit = next((p for p in tries if p.is_file()), None)
-        if hit is None:
-            raise BadMaps(f"{path}: missing {want.name} beside it (looked for "
-                          f"{', '.join(p.name for p in tries)} in {path.parent})")
-        found.append(hit)
-    return found
-
-
-def _read_map_file(path: Path, channels: int, limit: int) -> np.ndarray:
-    """One per-map file as (channels,H,W) float32 in [0,1], colour tags ignored."""
-    with _opened(path, limit) as inp:
-        px = _pixels(inp, path)
-    n = px.shape[2]
-    if channels == 3:
-        if n not in (3, 4):
-            raise BadMaps(f"{path}: {n} channel(s), expected RGB-encoded normals (3)")
-        out = px[..., :3]
-    else:
-        gray = n == 1 or (n in (3, 4) and np.array_equal(px[..., 0], px[..., 1])
-                          and np.array_equal(px[..., 0], px[..., 2]))
-        if not gray:
-            raise BadMaps(f"{path}: {n} channels that differ, expected one gray channel")
-        out = px[..., :1]
-    return np.ascontiguousarray(out.transpose(2, 0, 1))
-
-
-def _read_maps_exr(path: Path, limit: int) -> MapStack:
-    with _opened(path, limit) as inp:
-        if inp.format_name() != "openexr":
-            raise UnreadableImage(f"{path}: is a {inp.format_name()} file, not OpenEXR")
-        names = list(inp.spec().channelnames)
-        missing = [c for c in CHANNELS if c not in names]
-        if missing:
-            raise BadMaps(f"{path}: missing channel(s) {', '.join(missing)} (has {', '.join(names)}); "
-                          f"a map EXR holds {', '.join(CHANNELS)}")
-        px = _pixels(inp, path)
-    return MapStack.from_array(np.stack([px[..., names.index(c)] for c in CHANNELS]))
-
-
-def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapStack:
-    """Read, validate and normalise a map stack (EXR, or any one of its per-map files)."""
-    path = Path(path)
-    limit = _pixel_limit(max_pixels)
-    if path.suffix.lower() == ".exr":
-        return _read_maps_exr(path, limit).validate(str(path)).normalised()
-    files = map_files(path)
-    normal, rough, spec = (_read_map_file(f, c, limit) for f, c in zip(files, (3, 1, 1)))
-    for f, arr in zip(files[1:], (rough, spec)):
-        if arr.shape[1:] != normal.shape[1:]:
-            raise BadMaps(f"{f}: is {arr.shape[2]}x{arr.shape[1]} but {files[0].name} is "
-                          f"{normal.shape[2]}x{normal.shape[1]}")
-    source = ", ".join(str(f) for f in files)
-    return MapStack(2.0 * normal - 1.0, rough, spec).validate(source).normalised()
-
-
-def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) -> list[Path]:
-    """Write a stack as one EXR (float32, or half) or three 16-bit per-map files; return the paths."""
-    import OpenEXR
-
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix != ".exr" and suffix not in _MAP_SUFFIXES:
-        raise ValueError(f"{path}: map stacks are written as .exr, .png, .tif or .tiff, not {path.suffix!r}")
-    stack.validate(str(path))
-    if suffix == ".exr":
-        arr = stack.to_array().astype(np.float16 if half else np.float32)
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-
-        def write(tmp: str) -> None:
-            channels = {name: np.ascontiguousarray(arr[i]) for i, name in enumerate(CHANNELS)}
-            try:
-                OpenEXR.File(dict(header), channels).write(tmp)
-            except (RuntimeError, ValueError, OSError) as e:
-                raise UnwritableImage(f"{path}: could not write OpenEXR ({e})") from None
-
-        return [_atomic(path, write)]
-    fmt = _FORMATS[suffix]
-    encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
-    written = []
-    for target, arr in zip(_map_paths(path), (encoded, stack.roughness, stack.specular)):
-        written.append(_write_oiio(target, fmt, _spec(arr, fmt, 16), _quantise(arr, 16, fmt)))
-    return written
-
-
-def check_same_size(scan: Scan, stack: MapStack, *, source: str) -> None:
-    """Raise BadMaps naming `source` unless the scan and its maps have the same (H, W)."""
-    if scan.size != stack.size:
-        (sh, sw), (mh, mw) = scan.size, stack.size
-        raise BadMaps(f"{source}: scan {scan.path.name} is {sw}x{sh} but its maps are {mw}x{mh}; "
-                      f"maps must be aligned to the scan pixel for pixel")

@@ -80,11 +80,12 @@ def _check_out(out: Path, settings: dict) -> None:
 def _make(job: tuple) -> tuple[int, SynthMaterial | None]:
     """Generate and write material i; return it if the contact sheet needs it (a worker's task)."""
     from umat_al import io
+    from umat_al import mapio
 
     out, i, code, family, size, seed, ood, keep = job
     m = generate_material(family, size=size, seed=material_seed(seed, i), ood=ood)
     io.write_scan(out / "scans" / f"{code}.tif", m.scan, bits=16, ppi=1000.0, datetime=SCAN_DATETIME)
-    io.write_maps(out / "maps" / f"{code}.exr", m.maps)
+    mapio.write_maps(out / "maps" / f"{code}.exr", m.maps)
     return i, (m if keep else None)
 
 

@@ -1,0 +1,139 @@
+"""Map stacks on disk: one EXR, or three per-map image files.
+
+Map stacks (`read_maps`/`write_maps`): one EXR with channels normal.X/.Y/.Z, roughness.Y,
+specular.Y; or three files STEM_normal, STEM_roughness, STEM_specular (.png/.tif/.tiff, 16-bit,
+normals stored rgb = (n+1)/2, +Y up the image).  Colour tags of map files are ignored: they are data.
+
+Reading validates and normalises the stack (`MapStack.validate`, `.normalised`) and names the
+file in every error; writing is atomic, like every write of `umat_al.io`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from umat_al.errors import BadMaps, UnreadableImage, UnwritableImage
+from umat_al.io import FORMATS, Scan, atomic, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
+from umat_al.maps import CHANNELS, MAP_NAMES, MapStack
+
+_MAP_SUFFIXES = (".png", ".tif", ".tiff")
+
+
+def _stem_of(path: Path) -> str:
+    stem = path.stem
+    for name in MAP_NAMES:
+        if stem.endswith(f"_{name}"):
+            return stem[: -len(name) - 1]
+    return stem
+
+
+def _map_paths(path: Path) -> list[Path]:
+    """Where write_maps puts the per-map files for `path` (STEM.png or STEM_normal.png...)."""
+    stem = _stem_of(path)
+    return [path.with_name(f"{stem}_{name}{path.suffix}") for name in MAP_NAMES]
+
+
+def map_files(path: str | os.PathLike) -> list[Path]:
+    """The file(s) holding the stack at `path`: the EXR itself, or the three per-map siblings."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        return [path]
+    if suffix not in _MAP_SUFFIXES:
+        raise BadMaps(f"{path}: map stacks are .exr files or per-map .png/.tif/.tiff files, not {path.suffix!r}")
+    found = []
+    for want in _map_paths(path):
+        tries = [want] + [want.with_suffix(s) for s in _MAP_SUFFIXES if s != want.suffix.lower()]
+        hit = next((p for p in tries if p.is_file()), None)
+        if hit is None:
+            raise BadMaps(f"{path}: missing {want.name} beside it (looked for "
+                          f"{', '.join(p.name for p in tries)} in {path.parent})")
+        found.append(hit)
+    return found
+
+
+def _read_map_file(path: Path, channels: int, limit: int) -> np.ndarray:
+    """One per-map file as (channels,H,W) float32 in [0,1], colour tags ignored."""
+    with opened(path, limit) as inp:
+        px = pixels(inp, path)
+    n = px.shape[2]
+    if channels == 3:
+        if n not in (3, 4):
+            raise BadMaps(f"{path}: {n} channel(s), expected RGB-encoded normals (3)")
+        out = px[..., :3]
+    else:
+        gray = n == 1 or (n in (3, 4) and np.array_equal(px[..., 0], px[..., 1])
+                          and np.array_equal(px[..., 0], px[..., 2]))
+        if not gray:
+            raise BadMaps(f"{path}: {n} channels that differ, expected one gray channel")
+        out = px[..., :1]
+    return np.ascontiguousarray(out.transpose(2, 0, 1))
+
+
+def _read_maps_exr(path: Path, limit: int) -> MapStack:
+    with opened(path, limit) as inp:
+        if inp.format_name() != "openexr":
+            raise UnreadableImage(f"{path}: is a {inp.format_name()} file, not OpenEXR")
+        names = list(inp.spec().channelnames)
+        missing = [c for c in CHANNELS if c not in names]
+        if missing:
+            raise BadMaps(f"{path}: missing channel(s) {', '.join(missing)} (has {', '.join(names)}); "
+                          f"a map EXR holds {', '.join(CHANNELS)}")
+        px = pixels(inp, path)
+    return MapStack.from_array(np.stack([px[..., names.index(c)] for c in CHANNELS]))
+
+
+def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapStack:
+    """Read, validate and normalise a map stack (EXR, or any one of its per-map files)."""
+    path = Path(path)
+    limit = pixel_limit(max_pixels)
+    if path.suffix.lower() == ".exr":
+        return _read_maps_exr(path, limit).validate(str(path)).normalised()
+    files = map_files(path)
+    normal, rough, spec = (_read_map_file(f, c, limit) for f, c in zip(files, (3, 1, 1)))
+    for f, arr in zip(files[1:], (rough, spec)):
+        if arr.shape[1:] != normal.shape[1:]:
+            raise BadMaps(f"{f}: is {arr.shape[2]}x{arr.shape[1]} but {files[0].name} is "
+                          f"{normal.shape[2]}x{normal.shape[1]}")
+    source = ", ".join(str(f) for f in files)
+    return MapStack(2.0 * normal - 1.0, rough, spec).validate(source).normalised()
+
+
+def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) -> list[Path]:
+    """Write a stack as one EXR (float32, or half) or three 16-bit per-map files; return the paths."""
+    import OpenEXR
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix != ".exr" and suffix not in _MAP_SUFFIXES:
+        raise ValueError(f"{path}: map stacks are written as .exr, .png, .tif or .tiff, not {path.suffix!r}")
+    stack.validate(str(path))
+    if suffix == ".exr":
+        arr = stack.to_array().astype(np.float16 if half else np.float32)
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+        def write(tmp: str) -> None:
+            channels = {name: np.ascontiguousarray(arr[i]) for i, name in enumerate(CHANNELS)}
+            try:
+                OpenEXR.File(dict(header), channels).write(tmp)
+            except (RuntimeError, ValueError, OSError) as e:
+                raise UnwritableImage(f"{path}: could not write OpenEXR ({e})") from None
+
+        return [atomic(path, write)]
+    fmt = FORMATS[suffix]
+    encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
+    written = []
+    for target, arr in zip(_map_paths(path), (encoded, stack.roughness, stack.specular)):
+        written.append(write_oiio(target, fmt, oiio_spec(arr, fmt, 16), quantise(arr, 16, fmt)))
+    return written
+
+
+def check_same_size(scan: Scan, stack: MapStack, *, source: str) -> None:
+    """Raise BadMaps naming `source` unless the scan and its maps have the same (H, W)."""
+    if scan.size != stack.size:
+        (sh, sw), (mh, mw) = scan.size, stack.size
+        raise BadMaps(f"{source}: scan {scan.path.name} is {sw}x{sh} but its maps are {mw}x{mh}; "
+                      f"maps must be aligned to the scan pixel for pixel")
