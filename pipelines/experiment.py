@@ -17,8 +17,11 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -172,9 +175,17 @@ def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
     return False
 
 
-def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None) -> ExperimentResult:
-    """Import, create, drive every campaign to its last budget, and write the comparison report."""
+def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None, jobs: int = 1,
+                   report: bool = True) -> ExperimentResult | None:
+    """Import, create, drive every campaign to its last budget, and write the comparison report.
+
+    `jobs` > 1 drives the campaigns in that many worker processes (the strategies dealt out
+    among them, one torch thread each), which share nothing but the catalog; the rounds are
+    the same as with one process.  `report=False` (the workers) writes no comparison report.
+    """
     _check(config)
+    if jobs < 1:
+        raise UmatError(f"--jobs {jobs}: expected 1 or more worker processes")
     library = Path(config.library)
     _manifest(library)
     cat = init_catalog(config.db or f"experiment-{config.experiment}.db")
@@ -182,14 +193,37 @@ def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None) -> Ex
         import_library(cat, library, log=log)
         names = _campaigns(cat, config, config.steps or DEFAULT_STEPS, log=log)
         todo = [n for n in names if not _finished(cat, n)]
+        if jobs > 1 and len(todo) > 1:
+            _workers(config, cat.url, [s for s, n in zip(config.strategies, names) if n in todo], jobs, log=log)
+            todo = []
         while todo:  # in turns: every strategy one round, then the next round of each
             todo = [n for n in todo if not _advance(cat, n, library, log=log)]
-            _write_report(cat, config.experiment, names)  # partial results after every turn
+            if report:
+                _write_report(cat, config.experiment, names)  # partial results after every turn
+        if not report:
+            return None
         html, data = _write_report(cat, config.experiment, names)
         return ExperimentResult(html=html, json=html.with_suffix(".json"), url=cat.url,
                                 finished=all(_finished(cat, n) for n in names), beats_random=data["beats_random"])
     finally:
         cat.close()
+
+
+def _workers(config: ExperimentConfig, url: str, strategies: list[str], jobs: int, *, log: Log) -> None:
+    """Drive `strategies` in `jobs` worker processes (`python -m pipelines.experiment CONFIG`)."""
+    groups = [g for g in (strategies[i::jobs] for i in range(jobs)) if g]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # cores are shared out by processes, not threads
+    procs = []
+    for group in groups:
+        worker = {**asdict(config), "library": str(config.library), "db": url, "strategies": group}
+        log(f"worker {len(procs) + 1} of {len(groups)}: {', '.join(group)}")
+        procs.append((group, subprocess.Popen([sys.executable, "-m", "pipelines.experiment", json.dumps(worker)],
+                                              env=env)))
+    failed = [(group, proc.wait()) for group, proc in procs]
+    failed = [(group, rc) for group, rc in failed if rc != 0]
+    if failed:
+        raise UmatError("experiment workers failed: " + "; ".join(f"{', '.join(g)} (exit {rc})" for g, rc in failed)
+                        + "; run the same command again to carry on")
 
 
 # --- the comparison ----------------------------------------------------------------------------
@@ -333,3 +367,22 @@ def _write_report(cat: Catalog, name: str, campaigns: list[str]) -> tuple[Path, 
     write_atomic(folder / "experiment_report.json", dump_json(data))
     write_atomic(folder / "experiment_report.html", html.encode())
     return folder / "experiment_report.html", data
+
+
+def _worker(argv: list[str]) -> int:
+    """A worker of `run_experiment(jobs=N)`: drive the given strategies, write no report."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    fields = json.loads(argv[0])
+    config = ExperimentConfig(**{**fields, "library": Path(fields["library"])})
+    try:
+        run_experiment(config, log=lambda line: console.print(line, highlight=False, soft_wrap=True), report=False)
+    except UmatError as e:
+        console.print(f"error: {e}", highlight=False, soft_wrap=True)
+        return e.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_worker(sys.argv[1:]))

@@ -42,6 +42,24 @@ def _sets(options: dict) -> list[str]:
     return out
 
 
+def _catalog(db: Path, library: Path):
+    """A catalog of the library's scans with one test material per TEST_FAMILIES family, by hand."""
+    cat = init_catalog(str(db))
+    import_scans(cat, manifest=library / "manifest.csv")
+    with cat.session() as s:
+        rows = s.execute(select(Material.code, Material.family_id)).all()
+        fam = dict(s.execute(select(Family.id, Family.name)).all())
+        test = [min(c for c, f in rows if fam[f] == name) for name in TEST_FAMILIES]
+        s.execute(update(Material).where(Material.code.in_(test)).values(split="test"))
+    return cat, test
+
+
+def _run(library: Path, db: Path, *extra: str):
+    return runner.invoke(app, ["experiment", "--library", str(library), "--strategies", ",".join(STRATEGIES),
+                               "--budgets", "50,100", "--preset", "tiny", "--steps", "10", "--seed", "1",
+                               "--name", "tiny", "--db", str(db), "--json", *_sets(FAST), *extra])
+
+
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
     from umat_al.synth import write_library
@@ -52,19 +70,28 @@ def experiment(tmp_path_factory):
     library = root / "lib"
     write_library(library, n=28, size=64, seed=5)
     db = root / "exp.db"
-    cat = init_catalog(str(db))
-    import_scans(cat, manifest=library / "manifest.csv")
-    with cat.session() as s:
-        rows = s.execute(select(Material.code, Material.family_id)).all()
-        fam = dict(s.execute(select(Family.id, Family.name)).all())
-        test = [min(c for c, f in rows if fam[f] == name) for name in TEST_FAMILIES]
-        s.execute(update(Material).where(Material.code.in_(test)).values(split="test"))
-    result = runner.invoke(app, ["experiment", "--library", str(library), "--strategies", ",".join(STRATEGIES),
-                                 "--budgets", "50,100", "--preset", "tiny", "--steps", "10", "--seed", "1",
-                                 "--name", "tiny", "--db", str(db), "--json", *_sets(FAST)])
+    cat, test = _catalog(db, library)
+    result = _run(library, db)
     yield cat, library, db, test, result
     cat.close()
     mp.undo()
+
+
+def test_worker_processes_give_the_same_rounds(experiment, tmp_path, monkeypatch):
+    cat, library, *_ = experiment
+    monkeypatch.delenv("UMAT_AL_RUNS", raising=False)
+    other, _ = _catalog(tmp_path / "jobs.db", library)
+    result = _run(library, tmp_path / "jobs.db", "--jobs", "2")
+    assert result.exit_code == 0, result.output
+    assert "worker 1 of 2: sigma_brdf" in result.output and "worker 2 of 2: random" in result.output
+    one = json.loads((runs_dir(cat) / "experiment-tiny" / "experiment_report.json").read_text())
+    two = json.loads(Path(json.loads(result.stdout)["json"]).read_text())
+    assert two["finished"] and list(two["series"]) == list(STRATEGIES)
+    for strategy in STRATEGIES:  # seeded and deterministic: the same picks and the same models
+        a, b = one["series"][strategy], two["series"][strategy]
+        assert [(p["budget"], p["train_set"]) for p in a] == [(p["budget"], p["train_set"]) for p in b]
+        assert [p["test"]["l_brdf"] for p in a] == pytest.approx([p["test"]["l_brdf"] for p in b], abs=1e-6)
+    other.close()
 
 
 def test_the_command_prints_where_the_report_is(experiment):

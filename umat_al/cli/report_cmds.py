@@ -89,11 +89,14 @@ def experiment(
         "--set", help="Campaign setting KEY=VALUE (samples, tile, …, train.KEY), as `campaign create`.")] = None,
     db: Annotated[Optional[str], typer.Option(
         "--db", help="Catalog for the experiment, URL or SQLite file (default: ./experiment-NAME.db).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes driving the strategies "
+                                      "(one torch thread each); use the number of cores.")] = 1,
     as_json: JsonOption = False,
 ) -> None:
     """Run the paper's active-learning experiment: one campaign per strategy, then a comparison report.
 
-    The strategies share one catalog; each trains only on the materials it asked for.
+    The strategies share one catalog; each trains only on the materials it asked for.  With
+    --jobs N they run in N processes side by side (same rounds as one process).
 
     Run again, it carries on where it stopped.
 
@@ -109,7 +112,7 @@ def experiment(
     def say(line: str) -> None:
         err_console.print(line, highlight=False, soft_wrap=True)
 
-    result = run_experiment(config, log=say)
+    result = run_experiment(config, log=say, jobs=jobs)
     if as_json:
         console.print_json(json.dumps({"html": str(result.html), "json": str(result.json), "catalog": result.url,
                                        "finished": result.finished, "beats_random": result.beats_random}))
