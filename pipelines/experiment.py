@@ -167,6 +167,11 @@ def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
     if result.finished:
         return True
     lab = simulate_lab(cat, library, campaign=name, actor="experiment")
+    if not lab.requested and result.waiting_for:
+        # Another process measured the same materials for its own strategy in the meantime (the
+        # cold start is the same for all): importing them marked this campaign's requests too.
+        log(f"{name}: its {len(result.waiting_for)} requests were measured meanwhile")
+        return False
     if not lab.requested:
         raise UmatError(f"campaign {name}: round {result.round} is {result.state} and requests nothing; "
                         f"see `umat-al round status --campaign {name}`")

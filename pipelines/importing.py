@@ -16,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Selection
@@ -252,7 +253,20 @@ def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: P
     if not items and not rejected:
         raise UmatError("no measurement files found in " + ", ".join(map(str, paths or [manifest])))
     items = _check_duplicates(items, rejected)
+    try:
+        return _store_measurements(cat, items, rejected, instrument=instrument, measured_at=measured_at, actor=actor,
+                                   progress=progress)
+    except IntegrityError:
+        # Another process imported one of these stacks between our check and our commit (two
+        # strategies of an experiment measuring the same material): nothing was stored; check
+        # again, and it is "already there" now.
+        return _store_measurements(cat, items, [], instrument=instrument, measured_at=measured_at, actor=actor,
+                                   progress=None)
 
+
+def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str]], *, instrument: str | None,
+                        measured_at: datetime | None, actor: str, progress: Progress | None) -> ImportSummary:
+    """Check `items` against the catalog, then add them in one transaction (the import's second half)."""
     with cat.session() as s:
         mats = {m.code: (m.id, m.split) for m in s.scalars(select(Material))}
         sizes = {mid: (w, h) for mid, w, h in s.execute(select(ScanRow.material_id, ScanRow.width, ScanRow.height))}

@@ -74,6 +74,32 @@ def test_import_measurements_marks_labeled(db, library):
     assert cli("import", "measurements", "--manifest", str(library), db=db).output.count("28 already present") == 1
 
 
+def test_a_concurrent_import_of_the_same_measurement_is_not_an_error(db, library, monkeypatch):
+    """Another process imports the same stack between this import's check and its commit (two
+    strategies of an experiment measuring one material): this one retries and finds it there."""
+    from pipelines import importing
+
+    assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
+    manifest = library.parent / "manifest.csv" if library.is_file() else library / "manifest.csv"
+    rows = list(csv.DictReader(open(manifest, newline="")))
+    maps = manifest.parent / rows[0]["maps"]
+    real = importing._map_hashes
+    calls = []
+
+    def meanwhile(files):  # the other process commits while this one hashes
+        if not calls:
+            calls.append(1)
+            with open_catalog(str(db)) as other:
+                importing.import_measurements(other, [maps], instrument="other")
+        return real(files)
+
+    monkeypatch.setattr(importing, "_map_hashes", meanwhile)
+    with open_catalog(str(db)) as cat:
+        summary = importing.import_measurements(cat, [maps], instrument="mine")
+    assert summary.present == [rows[0]["code"]] and summary.added == []
+    assert counts(db)["Measurement"] == 1
+
+
 def test_import_scans_by_family_from_folder(db, library, tmp_path):
     folder = tmp_path / "satins"
     folder.mkdir()
