@@ -22,12 +22,12 @@ import torch
 from sqlalchemy import select
 
 from catalog.db import open_catalog
-from catalog.models import Campaign, Family, Material
+from catalog.models import Campaign, Material
 from pipelines.evaluation import test_metrics
-from pipelines.jobs import DEFAULTS
+from pipelines.jobs import setting, test_split, training_config
 from pipelines.workspace import link_measurement, link_scan, round_dir
 from umat_al import checkpoint
-from umat_al.train import TrainConfig, train
+from umat_al.train import train
 
 
 def main() -> None:
@@ -46,16 +46,13 @@ def main() -> None:
         camp = s.scalar(select(Campaign).where(Campaign.name == args.campaign))
         if camp is None:
             raise SystemExit(f"{args.db}: no campaign {args.campaign!r}")
-        setting = {**DEFAULTS, **(camp.settings or {})}
         frozen = round_dir(cat, camp.name, args.round) / "data" / "train.json"
         codes = json.loads(frozen.read_text())["codes"]  # the round's training set, as it trained
         pairs = [(link_scan(cat, m.scans[0], m.code, folder), link_measurement(cat, m.measurements[0], m.code, folder))
                  for m in s.scalars(select(Material).where(Material.code.in_(codes)).order_by(Material.code))]
-        test = [(m.code, fam, link_scan(cat, m.scans[0], m.code, folder),
-                 link_measurement(cat, m.measurements[0], m.code, folder))
-                for m, fam in s.execute(select(Material, Family.name).join(Family)
-                                        .where(Material.split == "test").order_by(Material.code))
-                if m.scans and m.measurements]
+        _, test = test_split(cat, s, folder)
+        configs = {seed: training_config(camp, seed=seed) for seed in args.seeds}
+        samples, tile, overlap, pixels = (setting(camp, k) for k in ("samples", "tile", "overlap", "score_pixels"))
         preset, steps, camp_seed = camp.preset, camp.steps, camp.seed
     print(f"{args.campaign} round {args.round}: {len(pairs)} training materials, {len(test)} test materials, "
           f"preset {preset}, {steps} steps, {torch.get_num_threads()} thread(s)", flush=True)
@@ -63,12 +60,9 @@ def main() -> None:
     for seed in args.seeds:
         run = args.out / f"{args.campaign}-r{args.round}-seed{seed}"
         t0 = time.perf_counter()
-        config = TrainConfig(**{"preset": preset, "steps": steps, "seed": seed, "ckpt_every": min(500, steps),
-                                **setting["train"]})
-        train(pairs, run, config, resume=True, progress=False)
-        metrics = test_metrics(checkpoint.load_generator(run), test, [], samples=setting["samples"],
-                               tile=setting["tile"], overlap=setting["overlap"], seed=camp_seed,
-                               pixels=setting["score_pixels"])["test"]
+        train(pairs, run, configs[seed], resume=True, progress=False)
+        metrics = test_metrics(checkpoint.load_generator(run), test, [], samples=samples, tile=tile, overlap=overlap,
+                               seed=camp_seed, pixels=pixels)["test"]
         rows.append(metrics)
         print(f"  seed {seed}: L_BRDF {metrics['l_brdf']:.4f}, angular {metrics['angular_deg']:.2f}° "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)

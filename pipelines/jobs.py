@@ -66,7 +66,30 @@ class Step:
     progress: bool = False
 
     def setting(self, camp: Campaign, key: str) -> Any:
-        return (camp.settings or {}).get(key, DEFAULTS[key])
+        return setting(camp, key)
+
+
+def setting(camp: Campaign, key: str) -> Any:
+    """A campaign's setting `key`, or its default."""
+    return (camp.settings or {}).get(key, DEFAULTS[key])
+
+
+def training_config(camp: Campaign, *, seed: int | None = None):
+    """The TrainConfig of the campaign's rounds (another `seed` retrains one for the noise check)."""
+    from umat_al.train import TrainConfig
+
+    try:
+        return TrainConfig(**{"preset": camp.preset, "steps": camp.steps, "seed": camp.seed if seed is None else seed,
+                              "ckpt_every": min(500, camp.steps), **setting(camp, "train")})
+    except TypeError as e:
+        raise UmatError(f"campaign {camp.name}: bad training setting ({e})") from None
+
+
+def test_split(cat: Catalog, s, folder: Path) -> tuple[set[int], list[tuple[str, str, Path, Path]]]:
+    """(ids of the test materials with a scan, (code, family, scan, maps) of those measured), linked in `folder`."""
+    ids = set(s.scalars(select(Material.id).where(Material.split == "test", Material.id.in_(select(Scan.material_id)))))
+    return ids, [(m.code, fam, link_scan(cat, sc, m.code, folder), link_measurement(cat, me, m.code, folder))
+                 for m, fam, sc, me in _rows(s, ids) if me is not None]
 
 
 def pause(point: str) -> None:
@@ -134,7 +157,7 @@ def _move_aside(path: Path, why: str, step: Step) -> Path | None:
     return dest
 
 
-def _warm_start(step: Step, camp: Campaign) -> Checkpoint | None:
+def _previous_checkpoint(step: Step, camp: Campaign) -> Checkpoint | None:
     """The previous trained round's Checkpoint row: where a warm-started round begins."""
     with step.cat.session() as s:
         return s.scalar(select(Checkpoint).join(Round, Checkpoint.id == Round.checkpoint_id)
@@ -145,19 +168,14 @@ def _warm_start(step: Step, camp: Campaign) -> Checkpoint | None:
 def train(step: Step) -> str:
     """Train (or resume) the round's model; commit its Checkpoint row."""
     from umat_al import checkpoint
-    from umat_al.train import TrainConfig
     from umat_al.train import train as run_training
 
     camp, rnd = _load(step)
     folder, run = round_dir(step.cat, camp.name, rnd.index) / "data", model_dir(step.cat, camp.name, rnd.index)
     pairs = _train_set(step, camp, folder)
-    try:
-        config = TrainConfig(**{"preset": camp.preset, "steps": camp.steps, "seed": camp.seed,
-                                "ckpt_every": min(500, camp.steps), **step.setting(camp, "train")})
-    except TypeError as e:
-        raise UmatError(f"campaign {camp.name}: bad training setting ({e})") from None
+    config = training_config(camp)
     t0 = time.perf_counter()
-    prev = _warm_start(step, camp) if camp.warm_start else None
+    prev = _previous_checkpoint(step, camp) if camp.warm_start else None
     init = checkpoint.require(prev.path) if prev is not None else None
     start = init.step if init else 0
     if init is not None and not run.exists():
@@ -242,10 +260,7 @@ def evaluate(step: Step) -> str:
     folder = round_dir(step.cat, camp.name, rnd.index) / "data"
     with step.cat.session() as s:
         p = pool(s, camp)
-        test_ids = set(s.scalars(select(Material.id).where(Material.split == "test",
-                                                           Material.id.in_(select(Scan.material_id)))))
-        test = [(m.code, fam, link_scan(step.cat, sc, m.code, folder), link_measurement(step.cat, me, m.code, folder))
-                for m, fam, sc, me in _rows(s, test_ids) if me is not None]
+        test_ids, test = test_split(step.cat, s, folder)
         everyone = [(m.code, fam, m.split, link_scan(step.cat, sc, m.code, folder))
                     for m, fam, sc, _ in _rows(s, test_ids | set(p.family))]
         ck = s.get(Checkpoint, rnd.checkpoint_id)

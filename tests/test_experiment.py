@@ -201,6 +201,7 @@ def test_running_again_with_other_settings_is_refused(experiment):
     (["--strategies", "sigma_brdf,best_guess"], "unknown strategy 'best_guess'"),
     (["--budgets", "50,20"], "not strictly increasing"),
     (["--strategies", "random,random"], "named twice"),
+    (["--jobs", "0"], "expected 1 or more worker processes"),
 ])
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, args, message):
     (tmp_path / "lib").mkdir()
