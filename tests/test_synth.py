@@ -13,9 +13,11 @@ from umat_al import io
 from umat_al import mapio
 from umat_al.cli import app
 from umat_al.errors import OutputNotEmpty, UnknownFamily
-from umat_al.synth import FAMILIES, generate_material, write_library
-from umat_al.synth.library import material_seed
-from umat_al.synth.materials import normals_from_height
+from umat_al.synth import FAMILIES, MIXES, family_counts, generate_material, write_library
+from umat_al.synth.library import material_seed, ood_indices
+from umat_al.synth.materials import GLOSSY_SATIN, LOOKS, normals_from_height
+from umat_al.synth.mix import (LAB_FAMILY_COUNTS, LAB_GLOSSY_SATIN_FRACTION, LAB_OOD_FRACTION, family_order,
+                               glossy_indices)
 
 SIZE = 64
 
@@ -128,6 +130,94 @@ def test_ood_sews_on_mirror_like_sequins():
     assert flat.sum() > 0.5 * sequin.sum() and np.allclose(ood.maps.normals[2][flat], 1.0)
 
 
+def test_glossy_satin_is_smoother_and_shinier_than_any_family():
+    for seed in (0, 1, 2):
+        ordinary = generate_material("satin", size=SIZE, seed=seed)
+        glossy = generate_material("satin", size=SIZE, seed=seed, glossy=True)
+        glossy.maps.validate("glossy")
+        assert glossy.glossy and not ordinary.glossy
+        assert np.array_equal(glossy.height, ordinary.height) and np.array_equal(glossy.albedo, ordinary.albedo)
+        assert glossy.maps.roughness.mean() < min(look.rough[0] for look in LOOKS.values())
+        assert glossy.maps.roughness.mean() + 0.1 < ordinary.maps.roughness.mean()
+        assert glossy.specular_level >= GLOSSY_SATIN.spec[0] >= max(look.spec[1] for look in LOOKS.values())
+        assert glossy.maps.specular.mean() > ordinary.maps.specular.mean()
+
+
+def test_glossy_is_refused_for_other_families():
+    with pytest.raises(ValueError, match="satin finish.*fleece"):
+        generate_material("fleece", size=16, glossy=True)
+
+
+# ---------------------------------------------------------------------------------- mixes
+
+def test_balanced_mix_is_round_robin():
+    families = list(FAMILIES)
+    for n in (1, 13, 30, 280):
+        assert family_order(n, mix="balanced", seed=4) == [families[i % 14] for i in range(n)]
+        assert family_counts(n) == {f: family_order(n).count(f) for f in FAMILIES}
+    assert set(family_counts(280).values()) == {20}
+
+
+def test_lab_mix_at_280_is_the_stated_table():
+    counts = family_counts(280, "lab")
+    assert counts == LAB_FAMILY_COUNTS and list(counts) == list(FAMILIES)
+    ranked = sorted(counts.values(), reverse=True)
+    assert sum(ranked[:4]) == 140  # four common families hold half the materials
+    assert ranked[-6:] == [6] * 6  # six rare ones a handful each
+
+
+@pytest.mark.parametrize("n", [28, 40, 100, 280, 281, 1000])
+def test_lab_mix_family_counts_are_unequal_with_a_floor(n):
+    counts = family_counts(n, "lab")
+    assert sum(counts.values()) == n and min(counts.values()) >= 2
+    ranked = sorted(counts.values(), reverse=True)
+    if n >= 40:
+        assert sum(ranked[:4]) >= 0.4 * n
+        assert all(2 <= c <= max(6, 0.025 * n) for c in ranked[-6:])
+    common = ("jersey", "plain", "twill", "interlock")
+    rare = ("crepe", "fleece", "jacquard", "milano", "pile", "leather")
+    assert min(counts[f] for f in common) >= max(counts[f] for f in rare)
+    assert family_counts(n, "lab") == counts  # from n alone: no seed, no state
+
+
+def test_lab_mix_keeps_every_family_in_the_pool_and_tests_each_at_280():
+    from umat_al.data import Pair, holdout_split
+
+    for n in (28, 280):
+        pairs = [Pair(f"{f}-{i:04d}", f, None, None) for i, f in enumerate(family_order(n, mix="lab", seed=0))]
+        train, held = holdout_split(pairs, fraction=0.1)
+        assert {p.family for p in train} == set(FAMILIES)
+        if n == 280:
+            assert {p.family for p in held} == set(FAMILIES)
+            assert all(round(0.1 * c) >= 1 for c in family_counts(n, "lab").values())  # catalog.splits' rule
+
+
+def test_lab_mix_order_is_a_seeded_shuffle():
+    a, b, c = (family_order(100, mix="lab", seed=s) for s in (3, 3, 4))
+    assert a == b and a != c
+    assert sorted(a) == sorted(c) and {f: a.count(f) for f in FAMILIES} == family_counts(100, "lab")
+    assert a[:14] != list(FAMILIES)
+
+
+def test_lab_mix_hard_materials_are_in_the_stated_share():
+    families = family_order(280, mix="lab", seed=0)
+    ood = set(ood_indices(280, LAB_OOD_FRACTION, 0))
+    glossy = glossy_indices(families, ood, mix="lab", seed=0)
+    assert len(ood) == 14
+    assert len(glossy) == round(LAB_GLOSSY_SATIN_FRACTION * 28) == 9
+    assert all(families[i] == "satin" for i in glossy) and not ood & set(glossy)
+    assert glossy == glossy_indices(families, ood, mix="lab", seed=0)
+    assert glossy_indices(families, ood, mix="balanced", seed=0) == []
+
+
+@pytest.mark.parametrize("mix, n", [("zipf", 40), ("lab", 27)])
+def test_write_library_refuses_a_mix_it_cannot_make(tmp_path, mix, n):
+    with pytest.raises(ValueError, match="balanced" if mix == "zipf" else "at least 28"):
+        write_library(tmp_path / "lib", n=n, size=16, mix=mix)
+    assert not (tmp_path / "lib").exists()
+    assert MIXES == ("balanced", "lab")
+
+
 # ---------------------------------------------------------------------------------- libraries
 
 @pytest.fixture(scope="module")
@@ -192,6 +282,67 @@ def test_library_does_not_depend_on_the_worker_count(tmp_path):
         assert np.array_equal(io.read_scan(one / scan).rgb, io.read_scan(two / scan).rgb)
 
 
+@pytest.fixture(scope="module")
+def lab_library(tmp_path_factory):
+    return write_library(tmp_path_factory.mktemp("lab"), n=40, size=24, seed=1, mix="lab")
+
+
+def test_lab_library_lists_the_mix_families_with_unique_codes(lab_library):
+    rows = list(csv.DictReader(lab_library.open()))
+    families = family_order(40, mix="lab", seed=1)
+    assert [r["family"] for r in rows] == families
+    assert [r["code"] for r in rows] == [f"{f}-{i:04d}" for i, f in enumerate(families)]
+    assert len({r["code"] for r in rows}) == 40
+    assert {f: families.count(f) for f in FAMILIES} == family_counts(40, "lab")
+
+
+def test_lab_library_records_the_mix_and_its_hard_materials(lab_library):
+    meta = json.loads((lab_library.parent / "synth.json").read_text())
+    assert meta["settings"]["mix"] == "lab" and meta["settings"]["ood_fraction"] == LAB_OOD_FRACTION
+    assert len(meta["ood_codes"]) == round(40 * LAB_OOD_FRACTION) == 2
+    satins = family_counts(40, "lab")["satin"]
+    assert len(meta["glossy_codes"]) == round(satins * LAB_GLOSSY_SATIN_FRACTION) == 1
+    code = meta["glossy_codes"][0]
+    assert code.startswith("satin-") and code not in meta["ood_codes"]
+    maps = mapio.read_maps(lab_library.parent / f"maps/{code}.exr")
+    assert maps.roughness.mean() < min(look.rough[0] for look in LOOKS.values())
+
+
+def test_lab_library_contact_sheet_has_a_row_per_family(lab_library):
+    import matplotlib.image
+
+    img = matplotlib.image.imread(lab_library.parent / "contact_sheet.png")
+    assert img.shape[0] > 14 * 24
+
+
+def test_lab_library_is_deterministic_for_a_seed(tmp_path):
+    a, b, c = (write_library(tmp_path / name, n=28, size=16, seed=s, mix="lab").parent
+               for name, s in (("a", 2), ("b", 2), ("c", 3)))
+    assert _snapshot(a) == _snapshot(b)
+    assert (a / "manifest.csv").read_text() != (c / "manifest.csv").read_text()
+
+
+def test_balanced_is_the_default_and_unchanged(tmp_path):
+    plain_ = write_library(tmp_path / "default", n=15, size=16, seed=2).parent
+    balanced = write_library(tmp_path / "balanced", n=15, size=16, seed=2, mix="balanced", ood_fraction=0.0).parent
+    assert _snapshot(plain_) == _snapshot(balanced)
+    rows = list(csv.DictReader((plain_ / "manifest.csv").open()))
+    assert [r["code"] for r in rows] == [f"{list(FAMILIES)[i % 14]}-{i:04d}" for i in range(15)]
+    meta = json.loads((plain_ / "synth.json").read_text())
+    assert meta["settings"] == {"n": 15, "size": 16, "seed": 2, "mix": "balanced", "ood_fraction": 0.0, "version": 1}
+    assert meta["ood_codes"] == meta["glossy_codes"] == []
+
+
+def test_a_library_from_before_mix_reruns_as_balanced(tmp_path):
+    lib = write_library(tmp_path / "lib", n=2, size=16, seed=0).parent
+    meta = json.loads((lib / "synth.json").read_text())
+    del meta["settings"]["mix"], meta["glossy_codes"]
+    (lib / "synth.json").write_text(json.dumps(meta))
+    write_library(lib, n=2, size=16, seed=0)
+    with pytest.raises(OutputNotEmpty, match="mix='balanced' \\(now 'lab'\\)"):
+        write_library(lib, n=28, size=16, seed=0, mix="lab")
+
+
 def test_library_refuses_a_foreign_folder_and_other_settings(tmp_path):
     foreign = tmp_path / "mine"
     foreign.mkdir()
@@ -222,6 +373,24 @@ def test_cli_synth_writes_a_library_and_reruns(tmp_path):
     before = (out / "maps" / "satin-0004.exr").read_bytes()
     assert runner.invoke(app, args).exit_code == 0
     assert (out / "maps" / "satin-0004.exr").read_bytes() == before
+
+
+def test_cli_synth_lab_mix(tmp_path):
+    out = tmp_path / "lib"
+    r = runner.invoke(app, ["synth", "--out", str(out), "--n", "28", "--size", "16", "--mix", "lab"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "synth.json").read_text())
+    assert meta["settings"]["mix"] == "lab" and len(meta["glossy_codes"]) == 1
+    r = runner.invoke(app, ["synth", "--out", str(out), "--n", "28", "--size", "16"])
+    assert r.exit_code == OutputNotEmpty.exit_code and "mix='lab' (now 'balanced')" in r.output
+
+
+@pytest.mark.parametrize("args, message", [(["--mix", "zipf"], "'zipf' is not one of 'balanced', 'lab'"),
+                                           (["--mix", "lab", "--n", "20"], "needs at least 28 materials")])
+def test_cli_synth_refuses_a_mix_it_cannot_make(tmp_path, args, message):
+    r = runner.invoke(app, ["synth", "--out", str(tmp_path / "lib"), "--size", "16", *args])
+    assert r.exit_code == 2 and message in " ".join(r.output.replace("│", " ").split())
+    assert "Traceback" not in r.output and not (tmp_path / "lib").exists()
 
 
 def test_cli_synth_refuses_a_non_empty_foreign_folder(tmp_path):

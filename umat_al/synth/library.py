@@ -5,9 +5,11 @@ Layout of `out/`:
     maps/{code}.exr      normals, roughness, specular (umat_al.io.write_maps)
     manifest.csv         code,family,scan,maps (paths relative to out/)
     contact_sheet.png    per family one row: scan, normals, roughness, specular
-    synth.json           what made it (settings, OOD codes); marks the folder as a synth library
+    synth.json           what made it (settings with the mix, the codes with sequins and the glossy
+                         satins); marks the folder as a synth library
 
-Codes are f"{family}-{i:04d}", families round-robin over FAMILIES.  Same settings -> same files.
+Codes are f"{family}-{i:04d}", the family of each index i set by the mix (umat_al.synth.mix:
+round-robin over FAMILIES, or the lab's unequal, seeded one).  Same settings -> same files.
 A non-empty folder is written into only if it is a synth library made with the same settings.
 """
 
@@ -23,6 +25,7 @@ import numpy as np
 from umat_al.errors import OutputNotEmpty
 from umat_al.synth.heightfields import FAMILIES
 from umat_al.synth.materials import SynthMaterial, generate_material
+from umat_al.synth.mix import check_mix, default_ood_fraction, family_order, glossy_indices
 
 MANIFEST = "manifest.csv"
 #: Fixed DateTime tag so a library regenerated from the same seed has byte-identical scans.
@@ -69,7 +72,7 @@ def _check_out(out: Path, settings: dict) -> None:
     if not isinstance(previous, dict) or previous.get("generator") != GENERATOR:
         raise OutputNotEmpty(f"{out}: is not empty and is not a synthetic library (no valid {MARKER}); "
                              f"nothing was written. Choose an empty or new folder.")
-    old = previous.get("settings", {})
+    old = {"mix": "balanced", **previous.get("settings", {})}  # libraries from before --mix were balanced
     diff = [f"{k}={old.get(k)!r} (now {v!r})" for k, v in settings.items() if old.get(k) != v]
     if diff:
         raise OutputNotEmpty(f"{out}: holds a synthetic library made with other settings "
@@ -82,23 +85,28 @@ def _make(job: tuple) -> tuple[int, SynthMaterial | None]:
     from umat_al import io
     from umat_al import mapio
 
-    out, i, code, family, size, seed, ood, keep = job
-    m = generate_material(family, size=size, seed=material_seed(seed, i), ood=ood)
+    out, i, code, family, size, seed, ood, glossy, keep = job
+    m = generate_material(family, size=size, seed=material_seed(seed, i), ood=ood, glossy=glossy)
     io.write_scan(out / "scans" / f"{code}.tif", m.scan, bits=16, ppi=1000.0, datetime=SCAN_DATETIME)
     mapio.write_maps(out / "maps" / f"{code}.exr", m.maps)
     return i, (m if keep else None)
 
 
 def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed: int = 0,
-                  ood_fraction: float = 0.0, progress: Callable[[int, int], None] | None = None,
-                  workers: int = 1) -> Path:
+                  mix: str = "balanced", ood_fraction: float | None = None,
+                  progress: Callable[[int, int], None] | None = None, workers: int = 1) -> Path:
     """Generate n materials into `out` (see module docstring); return the manifest's path.
 
-    `progress(done, n)` is called after each material is written (done = 1..n).  With
-    `workers` > 1, that many spawned processes generate in parallel (the files do not depend on
-    it; a calling script needs the usual `if __name__ == "__main__":` guard)."""
+    `mix` is one of umat_al.synth.mix.MIXES; `ood_fraction` (the share with sequins) defaults to
+    the mix's (0 balanced, LAB_OOD_FRACTION lab).  `progress(done, n)` is called after each
+    material is written (done = 1..n).  With `workers` > 1, that many spawned processes generate
+    in parallel (the files do not depend on it; a calling script needs the usual
+    `if __name__ == "__main__":` guard)."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
+    check_mix(mix, n)
+    if ood_fraction is None:
+        ood_fraction = default_ood_fraction(mix)
     if not 0.0 <= ood_fraction <= 1.0:
         raise ValueError(f"ood_fraction must be in [0, 1], got {ood_fraction}")
     if size < 8:
@@ -106,21 +114,23 @@ def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     out = Path(out)
-    settings = {"n": int(n), "size": int(size), "seed": int(seed), "ood_fraction": float(ood_fraction),
-                "version": FORMAT_VERSION}
+    settings = {"n": int(n), "size": int(size), "seed": int(seed), "mix": mix,
+                "ood_fraction": float(ood_fraction), "version": FORMAT_VERSION}
     _check_out(out, settings)
     (out / "scans").mkdir(parents=True, exist_ok=True)
     (out / "maps").mkdir(exist_ok=True)
-    families = list(FAMILIES)
-    codes = [f"{families[i % len(families)]}-{i:04d}" for i in range(n)]
+    families = family_order(n, mix=mix, seed=seed)
+    codes = [f"{families[i]}-{i:04d}" for i in range(n)]
     ood = set(ood_indices(n, ood_fraction, seed))
+    glossy = set(glossy_indices(families, ood, mix=mix, seed=seed))
     _write_text(out / MARKER, json.dumps({"generator": GENERATOR, "settings": settings,
-                                          "ood_codes": [codes[i] for i in sorted(ood)]}, indent=2) + "\n")
-    first: dict[str, int] = {}  # the contact sheet shows each family's first in-distribution material
-    for i in sorted(range(n), key=lambda i: (i in ood, i)):
-        first.setdefault(families[i % len(families)], i)
+                                          "ood_codes": [codes[i] for i in sorted(ood)],
+                                          "glossy_codes": [codes[i] for i in sorted(glossy)]}, indent=2) + "\n")
+    first: dict[str, int] = {}  # the contact sheet shows each family's first ordinary material
+    for i in sorted(range(n), key=lambda i: (i in ood or i in glossy, i)):
+        first.setdefault(families[i], i)
     keep = set(first.values())
-    jobs = [(out, i, codes[i], families[i % len(families)], int(size), int(seed), i in ood, i in keep)
+    jobs = [(out, i, codes[i], families[i], int(size), int(seed), i in ood, i in glossy, i in keep)
             for i in range(n)]
     examples: dict[int, SynthMaterial] = {}
     n_workers = max(1, min(int(workers), n))
@@ -142,11 +152,19 @@ def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    lines = ["code,family,scan,maps"] + [f"{c},{families[i % len(families)]},scans/{c}.tif,maps/{c}.exr"
+    lines = ["code,family,scan,maps"] + [f"{c},{families[i]},scans/{c}.tif,maps/{c}.exr"
                                          for i, c in enumerate(codes)]
     _write_text(out / MANIFEST, "\n".join(lines) + "\n")
-    contact_sheet(out / CONTACT_SHEET, {examples[i].family: examples[i] for i in sorted(examples)})
+    contact_sheet(out / CONTACT_SHEET, {examples[i].family: examples[i] for i in _sheet_order(examples, mix)})
     return out / MANIFEST
+
+
+def _sheet_order(examples: dict[int, SynthMaterial], mix: str) -> list[int]:
+    """The contact sheet's rows: by index (balanced: FAMILIES order), by FAMILIES order (lab: shuffled)."""
+    if mix == "balanced":
+        return sorted(examples)
+    rank = {f: k for k, f in enumerate(FAMILIES)}
+    return sorted(examples, key=lambda i: rank[examples[i].family])
 
 
 def _shrink(img: np.ndarray, most: int = 160) -> np.ndarray:

@@ -5,6 +5,8 @@ ranges: satins glossy, fleece and pile rough and dull, leather in between), but 
 specular LEVEL is drawn independently of everything the scan shows; only the scan's weak
 specular leak reveals it, so a model cannot fully infer it (`SynthMaterial.specular_level`).
 `ood=True` sews metallic sequins on top: flat discs, very low roughness, high specular.
+`glossy=True` (satins only) gives a high-gloss finish (GLOSSY_SATIN): the same weave and dye,
+roughness below every family's usual range, specular at the top of them all.
 """
 
 from __future__ import annotations
@@ -48,13 +50,19 @@ LOOKS: dict[str, Look] = {
 }
 assert set(LOOKS) == set(FAMILIES)
 
+#: A satin finished to a high gloss (a charmeuse, a calendered or coated satin). Its roughness
+#: (0.03-0.08) is below that of every family in LOOKS and its specular level (0.95-1.0) at the
+#: top of all of them, so a model that has seen only ordinary satins gets it wrong: a hard
+#: material of the lab mix.
+GLOSSY_SATIN = Look((0.03, 0.08), (0.95, 1.0), (0.0, 0.05, 0.0), (1.0, 0.6, 1.0), fuzz=0.01)
+
 
 @dataclass(frozen=True, eq=False)
 class SynthMaterial:
     """albedo (3,H,W) and scan (3,H,W) float32 linear in [0,1]; height (H,W) px; maps (MapStack).
 
     specular_level: the per-material level the specular map was drawn around (the partly hidden
-    truth); ood: whether sequins were added."""
+    truth); ood: whether sequins were added; glossy: whether it has the GLOSSY_SATIN finish."""
 
     family: str
     albedo: np.ndarray
@@ -63,6 +71,7 @@ class SynthMaterial:
     height: np.ndarray
     specular_level: float
     ood: bool = False
+    glossy: bool = False
 
 
 def normals_from_height(height: np.ndarray) -> np.ndarray:
@@ -152,8 +161,8 @@ def _crown(height: np.ndarray) -> np.ndarray:
     return np.clip(0.5 + local / (2.5 * float(local.std()) + 1e-6), 0, 1)
 
 
-def _rough_spec(rng: np.random.Generator, family: str, r: Relief, specular_level: float):
-    look, shape = LOOKS[family], r.height.shape
+def _rough_spec(rng: np.random.Generator, family: str, look: Look, r: Relief, specular_level: float):
+    shape = r.height.shape
     crown = _crown(r.height)
     yj = rng.standard_normal((2, 101)).astype(np.float32)
     level = rng.uniform(*look.rough)
@@ -184,10 +193,16 @@ def _sequins(rng: np.random.Generator, height, albedo, rough, spec):
     return height, albedo, rough, spec
 
 
-def generate_material(family: str, *, size: int = 256, seed: int = 0, ood: bool = False) -> SynthMaterial:
-    """A seeded synthetic material of `family` (a key of FAMILIES), size x size px at 1000 PPI."""
+def generate_material(family: str, *, size: int = 256, seed: int = 0, ood: bool = False,
+                      glossy: bool = False) -> SynthMaterial:
+    """A seeded synthetic material of `family` (a key of FAMILIES), size x size px at 1000 PPI.
+
+    `ood`: sequins on top; `glossy`: the GLOSSY_SATIN finish (satin only). Either way the
+    weave, dye and scan noise are those of the same seed without it."""
     if family not in FAMILIES:
         raise UnknownFamily(f"unknown family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if glossy and family != "satin":
+        raise ValueError(f"glossy is a satin finish; got family {family!r}")
     if int(size) < 8:
         raise ValueError(f"size must be at least 8 px, got {size}")
     if int(seed) < 0:
@@ -198,11 +213,12 @@ def generate_material(family: str, *, size: int = 256, seed: int = 0, ood: bool 
     shape = (int(size), int(size))
     r = relief(family, base, shape)
     albedo = _albedo(base, family, r)
-    specular_level = float(base.uniform(*LOOKS[family].spec))  # hidden: nothing above depends on it
-    rough, spec = _rough_spec(base, family, r, specular_level)
+    look = GLOSSY_SATIN if glossy else LOOKS[family]  # the same draws either way, from other ranges
+    specular_level = float(base.uniform(*look.spec))  # hidden: nothing above depends on it
+    rough, spec = _rough_spec(base, family, look, r, specular_level)
     height = r.height
     if ood:
         height, albedo, rough, spec = _sequins(extra, height, albedo, rough, spec)
     maps = MapStack(normals_from_height(height), rough[None], spec[None]).validate(f"synthetic {family}")
     scan = simulate_scan(albedo, maps, height, rng=sensor)
-    return SynthMaterial(family, albedo, maps, scan, height, specular_level, ood)
+    return SynthMaterial(family, albedo, maps, scan, height, specular_level, ood, glossy)
