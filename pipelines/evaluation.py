@@ -1,4 +1,5 @@
-"""Measuring a model: σ of one scan, the test-split metrics of a round, the pool's embedding map.
+"""Measuring a model: σ of one scan, the test-split metrics of a round beside the trivial
+predictor's, how well σ_BRDF tracks the error, the pool's embedding map.
 
 What `pipelines.jobs` computes with a trained generator, kept apart from the catalog work:
 nothing here touches the database.  σ comes from MC Dropout (`umat_al.uncertainty`) on a
@@ -104,11 +105,55 @@ def embedding(model, everyone, *, side: int) -> dict[str, Any]:
 #: Round.metrics names (contract) of metrics.table2's keys.
 TABLE2_NAMES = {"l_brdf": "l_brdf", "angular_deg": "angular_deg", "l1_roughness": "rough_l1",
                 "rho_roughness": "rough_rho", "l1_specular": "spec_l1", "rho_specular": "spec_rho"}
+#: The metrics the trivial predictor is scored on (Round.metrics["test"]["trivial_" + name]).
+TRIVIAL_NAMES = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
+#: The skills (Round.metrics["test"]["skill_" + name]) that must be positive, and how people call them.
+SKILL_NAMES = {"l_brdf": "L_BRDF", "angular_deg": "angular error"}
+
+
+def pool_means(maps_paths) -> tuple[float, float]:
+    """(roughness, specular): the means over measured map stacks (files that
+    umat_al.mapio.read_maps reads), each stack weighted equally: the trivial predictor's constants."""
+    from umat_al import mapio
+    from umat_al.metrics import stack_means
+
+    return stack_means(mapio.read_maps(path).to_array() for path in maps_paths)
+
+
+def _mean(values) -> float | None:
+    return float(np.nanmean(values)) if len(values) else None
+
+
+def _trivial_row(gt, trivial: tuple[float, float] | None) -> dict[str, float | None]:
+    """The trivial predictor's table-2 metrics (Round.metrics names) against one ground truth."""
+    from umat_al import metrics as M
+
+    if trivial is None:
+        return dict.fromkeys(TRIVIAL_NAMES)
+    t2 = M.table2(gt, M.trivial_maps(gt, *trivial))
+    return {TABLE2_NAMES[k]: v for k, v in t2.items() if TABLE2_NAMES[k] in TRIVIAL_NAMES}
+
+
+def _beside_trivial(rows: list[dict], summary: dict[str, Any]) -> dict[str, Any]:
+    """trivial_* (means over the test materials) and skill_* of the model's means."""
+    from umat_al.metrics import skill
+
+    out: dict[str, Any] = {f"trivial_{k}": _mean([r[f"trivial_{k}"] for r in rows if r[f"trivial_{k}"] is not None])
+                           for k in TRIVIAL_NAMES}
+    out.update({f"skill_{k}": skill(summary[k], out[f"trivial_{k}"]) for k in SKILL_NAMES})
+    return out
 
 
 def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
-                 pixels: int = 0) -> dict[str, Any]:
-    """Table-2 metrics, L_BRDF, artifact rate and Pearson(σ_BRDF, L_BRDF) over the test split."""
+                 pixels: int = 0, trivial: tuple[float, float] | None = None) -> dict[str, Any]:
+    """Table-2 metrics, L_BRDF, artifact rate over the test split, and how well σ_BRDF tracks
+    L_BRDF (umat_al.metrics.sigma_brdf_quality: Pearson, Spearman, AUSE, top-k capture).
+
+    With `trivial` = (roughness, specular) (`pool_means` of the training set), the trivial
+    predictor is measured on the same materials: trivial_* keys and skill_l_brdf,
+    skill_angular_deg (1 − metric/trivial); without it, those are None.  Returns {"test": the
+    summary, "per_material": rows, "sparsification": the curves, "embedding": the pool's map}.
+    """
     import torch
 
     from umat_al import mapio
@@ -123,16 +168,47 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
         t2 = M.table2(gt, est)
         flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))
         rows.append({"code": code, "family": family, **{TABLE2_NAMES[k]: v for k, v in t2.items()},
-                     "sigma_brdf": pred.sigma_brdf})
-    summary: dict[str, Any] = {k: float(np.nanmean([r[k] for r in rows])) if rows else None
-                               for k in TABLE2_NAMES.values()}
+                     "sigma_brdf": pred.sigma_brdf,
+                     **{f"trivial_{k}": v for k, v in _trivial_row(gt, trivial).items()}})
+    summary: dict[str, Any] = {k: _mean([r[k] for r in rows]) for k in TABLE2_NAMES.values()}
     summary["artifact_rate"] = float(np.mean(flags)) if flags else None
-    summary["pearson_sigma_lbrdf"] = (M.pearson(torch.tensor([r["sigma_brdf"] for r in rows]),
-                                                torch.tensor([r["l_brdf"] for r in rows]))
-                                      if len(rows) >= 2 else None)
-    per = [{k: r.get(k) for k in ("code", "family", "l_brdf", "angular_deg", "rough_l1", "spec_l1", "sigma_brdf")}
-           for r in rows]
-    return {"test": summary, "per_material": per, "embedding": embedding(model, everyone, side=tile)}
+    summary.update(_beside_trivial(rows, summary))
+    quality = M.sigma_brdf_quality(rows)
+    curves = quality.pop("sparsification")
+    summary.update(quality)
+    per = [{k: r.get(k) for k in ("code", "family", "l_brdf", "angular_deg", "rough_l1", "spec_l1", "sigma_brdf",
+                                  "trivial_l_brdf", "trivial_angular_deg")} for r in rows]
+    return {"test": summary, "per_material": per, "sparsification": curves,
+            "embedding": embedding(model, everyone, side=tile)}
+
+
+def behind_trivial(test: dict[str, Any]) -> dict[str, float]:
+    """The skills of a round's test summary that are <= 0 (name as people say it -> skill): where
+    the model does not beat the trivial predictor.  Missing skills judge nothing."""
+    return {label: test[f"skill_{k}"] for k, label in SKILL_NAMES.items()
+            if isinstance(test.get(f"skill_{k}"), (int, float)) and test[f"skill_{k}"] <= 0}
+
+
+def headline(test: dict[str, Any]) -> str:
+    """The test summary in a few words, "L_BRDF 0.2907, skill 0.0707; angular error 23.5°, skill
+    0.0147" (what is missing is left out)."""
+    parts = []
+    for key, (label, unit) in {"l_brdf": ("L_BRDF", ""), "angular_deg": ("angular error", "°")}.items():
+        value, gain = test.get(key), test.get(f"skill_{key}")
+        if isinstance(value, (int, float)):
+            gain_text = f", skill {gain:.3g}" if isinstance(gain, (int, float)) else ""
+            parts.append(f"{label} {value:.4g}{unit}{gain_text}")
+    return "; ".join(parts)
+
+
+def trivial_warning(test: dict[str, Any], *, who: str = "the model") -> str | None:
+    """A one-line `warning: …` when the model does not beat the trivial predictor, else None."""
+    behind = behind_trivial(test)
+    if not behind:
+        return None
+    skills = " and ".join(f"{label} (skill {value:.3g})" for label, value in behind.items())
+    return (f"warning: {who} does not beat the trivial predictor (flat normals, the pool's mean roughness "
+            f"and specular) on {skills}; its σ_BRDF and picks rest on a model that has not learned")
 
 
 def train_curve(run: Path) -> list[dict[str, float]]:

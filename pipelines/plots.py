@@ -107,10 +107,19 @@ def budget_curves(series: Mapping[str, Sequence[Mapping]], *, metrics: Sequence[
     return _uri(fig)
 
 
-def sigma_vs_error(points: Sequence[Mapping], *, r: float | None) -> str:
-    """Scatter of σ_BRDF against L_BRDF over the test materials, coloured by family."""
-    fig = _figure(6.0, 4.2)
-    ax = fig.subplots()
+def sigma_vs_error(points: Sequence[Mapping], *, r: float | None, sparsification: Mapping | None = None,
+                   ause: float | None = None, ause_random: float | None = None) -> str:
+    """Scatter of σ_BRDF against L_BRDF over the test materials, coloured by family; with the
+    `sparsification` curves ({"fraction", "sigma", "oracle"}), their plot beside it."""
+    fig = _figure(11.5 if sparsification else 6.0, 4.2)
+    axes = fig.subplots(1, 2 if sparsification else 1, squeeze=False).ravel()
+    _scatter_sigma_error(axes[0], points, r=r)
+    if sparsification:
+        _sparsification(axes[1], sparsification, ause=ause, ause_random=ause_random)
+    return _uri(fig)
+
+
+def _scatter_sigma_error(ax, points: Sequence[Mapping], *, r: float | None) -> None:
     families = sorted({p["family"] for p in points})
     for fam in families:
         pts = [p for p in points if p["family"] == fam and _finite(p.get("sigma_brdf"))
@@ -127,7 +136,24 @@ def sigma_vs_error(points: Sequence[Mapping], *, r: float | None) -> str:
     ax.grid(alpha=0.3)
     if families:
         ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
-    return _uri(fig)
+
+
+def _sparsification(ax, curves: Mapping, *, ause: float | None, ause_random: float | None) -> None:
+    """The sparsification curve by σ_BRDF, the oracle's (by the true error) and a random ranking's
+    (flat at the mean error); AUSE is the area between the first two."""
+    x = [100 * f for f in curves["fraction"]]
+    ax.fill_between(x, curves["oracle"], curves["sigma"], color=_PALETTE[0], alpha=0.15, lw=0)
+    ax.plot(x, curves["sigma"], color=_PALETTE[0], lw=2, label="removing the highest σ_BRDF first")
+    ax.plot(x, curves["oracle"], color="#333", lw=1.4, ls="--", label="oracle: removing the largest error first")
+    ax.axhline(curves["oracle"][0], color="#999", lw=1.2, ls=":", label="random order (expected)")
+    title = "sparsification"
+    if _finite(ause):
+        title += f": AUSE {ause:.3g}" + (f" (random {ause_random:.3g})" if _finite(ause_random) else "")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("test materials removed (%)", fontsize=9)
+    ax.set_ylabel("mean L_BRDF of the rest", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, frameon=False, loc="best")
 
 
 def family_bars(rows: Sequence[Mapping]) -> str:

@@ -4,8 +4,11 @@
 split, the campaign's earlier rounds (and the other campaigns on the same catalog, one line per
 strategy), the picks with their thumbnails, the pool's feature-space map, the training curve,
 timings and the model's identity; it writes both files atomically into
-`runs_dir(cat)/<campaign>/round-<index>/`.  Pieces that are absent (a round still training, the
-final round that picks nothing) are said so in words, never left blank.
+`runs_dir(cat)/<campaign>/round-<index>/`.  Every accuracy number stands beside the trivial
+predictor's (flat normals, the pool's mean roughness and specular) with the skill; a round whose
+model does not beat it gets a red banner at the top.  Pieces that are absent (a round still
+training, the final round that picks nothing, an older round evaluated before the trivial
+predictor and the sparsification curve were measured) are said so in words or shown as "—".
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines import plots
 from pipelines.campaigns import get_campaign, pool
+from pipelines.evaluation import SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
 from pipelines.rounds import COLD_START, next_budget
 from pipelines.workspace import round_dir
 from umat_al.errors import UmatError
@@ -225,6 +229,10 @@ def _summary(d: dict) -> str:
     parts.append(lb)
     if test.get("angular_deg") is not None:
         parts.append(f"normals off by {fmt(test.get('angular_deg'), 3)}° on average")
+    skills = {label: test.get(f"skill_{k}") for k, label in SKILL_NAMES.items()}
+    if any(v is not None for v in skills.values()):
+        parts.append("skill over the trivial predictor "
+                     + " and ".join(f"{fmt(v, 3)} on {label}" for label, v in skills.items()))
     if d["picks"]:
         parts.append(f"picked {len(d['picks'])} for measurement"
                      + (f" (to reach {fmt(d['next_budget'])}%)" if d["next_budget"] is not None else ""))
@@ -273,7 +281,9 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
                       "rounds_in_campaign": len(camp.rounds)},
             "counts": _counts(s, camp),
             "metrics": {"n_train": metrics.get("n_train"), "test": dict(metrics.get("test") or {}),
-                        "per_material": list(metrics.get("per_material") or [])} if metrics else None,
+                        "per_material": list(metrics.get("per_material") or []),
+                        "sparsification": metrics.get("sparsification")} if metrics else None,
+            "behind_trivial": behind_trivial(metrics.get("test") or {}),
             "previous": None,
             "by_family": _by_family(list(metrics.get("per_material") or [])),
             "history": _history(s, camp.id),
@@ -306,7 +316,9 @@ def _figures(d: dict) -> dict[str, str | None]:
     return {
         "budget": plots.budget_curves(d["history"], highlight=label, marker_budget=d["round"]["budget"])
         if d["history"] else None,
-        "sigma_vs_error": plots.sigma_vs_error(per, r=(m["test"].get("pearson_sigma_lbrdf") if m else None))
+        "sigma_vs_error": plots.sigma_vs_error(per, r=m["test"].get("pearson_sigma_lbrdf"),
+                                               sparsification=m.get("sparsification"), ause=m["test"].get("ause"),
+                                               ause_random=m["test"].get("ause_random"))
         if any(p.get("sigma_brdf") is not None for p in per) else None,
         "families": plots.family_bars(d["by_family"]) if d["by_family"] else None,
         "embedding": plots.embedding_map(d["embedding"]["points"], method=d["embedding"].get("method", "pca"))
@@ -325,7 +337,7 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
     data = round_report_data(cat, round_id)
     folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
     html = render("round_report.html", d=data, fig=_figures(data), thumbs=_thumbs(folder, data["picks"]),
-                  metric_labels=plots.METRICS)
+                  metric_labels=plots.METRICS, trivial_names=TRIVIAL_NAMES, skill_names=SKILL_NAMES)
     write_atomic(folder / "report.json", dump_json(data))
     write_atomic(folder / "report.html", html.encode())
     return folder / "report.html"

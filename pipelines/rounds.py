@@ -190,7 +190,8 @@ def run(cat: Catalog, campaign: str | None = None, *, log: Log = lambda _: None,
             if did is None:
                 break
             result.actions.append(did)
-            log(did)
+            for line in did.splitlines():  # a step's warnings follow its message, a line each
+                log(line)
         else:
             raise UmatError(f"campaign {name}: {MAX_STEPS} steps without reaching a wait; the round is "
                             f"stuck in state {rnd.state!r} (see `umat-al round status`); please report this")
@@ -201,16 +202,23 @@ def run(cat: Catalog, campaign: str | None = None, *, log: Log = lambda _: None,
     return result
 
 
+def _timed(message: str, t0: float) -> str:
+    """A step's message with the seconds since `t0` after its first line (the lines after it are
+    warnings: `warning: …`)."""
+    first, *rest = message.split("\n")
+    return "\n".join([f"{first} ({time.perf_counter() - t0:.1f} s)", *rest])
+
+
 def _advance(cat: Catalog, step: jobs.Step, camp: Campaign, rnd: Round, result: RunResult,
              reported: set[int]) -> str | None:
     """One step of the round's state; None when there is nothing to do now."""
     t0 = time.perf_counter()
     if rnd.state == "training":
         if rnd.checkpoint_id is None:
-            return jobs.train(step) + f" ({time.perf_counter() - t0:.1f} s)"
-        return jobs.evaluate(step) + f" ({time.perf_counter() - t0:.1f} s)"
+            return _timed(jobs.train(step), t0)
+        return _timed(jobs.evaluate(step), t0)
     if rnd.state == "scoring":
-        return jobs.score(step, final=is_final(camp, rnd)) + f" ({time.perf_counter() - t0:.1f} s)"
+        return _timed(jobs.score(step, final=is_final(camp, rnd)), t0)
     if rnd.state == "selecting":
         if rnd.strategy == COLD_START:
             return jobs.cold_start(step, budget=rnd.budget)

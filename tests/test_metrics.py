@@ -1,4 +1,5 @@
-"""Metrics on hand-computed cases: per-map accuracy, L_BRDF (Eq. 3), the artifact detector."""
+"""Metrics on hand-computed cases: per-map accuracy, L_BRDF (Eq. 3), the artifact detector, the trivial
+predictor and its skill, and how well an uncertainty ranks the error."""
 
 from __future__ import annotations
 
@@ -10,8 +11,10 @@ import torch
 import torch.nn.functional as F
 
 from umat_al.errors import BadMaps
-from umat_al.metrics import (ARTIFACT_THRESHOLDS, TABLE2_KEYS, angular_error_deg, artifacts, box_filter, box_side,
-                             homogeneity, l1, l_brdf, mutual_information, pearson, table2)
+from umat_al.metrics import (ARTIFACT_THRESHOLDS, QUALITY_KEYS, TABLE2_KEYS, angular_error_deg, artifacts,
+                             box_filter, box_side, homogeneity, l1, l_brdf, mutual_information, pearson, ranks,
+                             sigma_brdf_quality, skill, sparsification, spearman, stack_means, table2, topk_capture,
+                             trivial_maps)
 from umat_al.render import GREY_ALBEDO, LIGHT_VIEW_PAIRS, brdf, light_cosine
 
 
@@ -174,3 +177,109 @@ def test_artifacts_accepts_integer_scans_and_rejects_mismatch():
     assert a["specular"]["e2"] == pytest.approx(b["specular"]["e2"], rel=1e-6)
     with pytest.raises(BadMaps, match="size"):
         artifacts(scan, stack(32, 32))
+
+
+# --- the trivial predictor ---------------------------------------------------------------
+
+def test_trivial_maps_are_flat_unit_normals_and_the_constants():
+    like = stack(12, 20, seed=3).double()
+    flat = trivial_maps(like, 0.4, 0.25)
+    assert flat.shape == like.shape and flat.dtype == torch.float64
+    torch.testing.assert_close(flat[:3].norm(dim=0), torch.ones(12, 20, dtype=torch.float64))
+    assert (flat[:2] == 0).all() and (flat[2] == 1).all()
+    assert (flat[3] == 0.4).all() and (flat[4] == 0.25).all()
+    assert angular_error_deg(flat[:3], flat[:3]) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(BadMaps, match=r"\(5, H, W\)"):
+        trivial_maps(torch.zeros(3, 4, 4), 0.5, 0.5)
+
+
+def test_trivial_maps_score_zero_against_a_flat_truth():
+    truth = trivial_maps(torch.zeros(5, 8, 8), 0.3, 0.6)
+    assert table2(truth, trivial_maps(truth, 0.3, 0.6))["l_brdf"] == 0.0
+    assert table2(truth, trivial_maps(truth, 0.5, 0.6))["l_brdf"] > 0.0
+
+
+def test_stack_means_weight_each_stack_equally():
+    small, large = torch.zeros(5, 2, 2), torch.zeros(5, 8, 8)
+    small[3], small[4], large[3], large[4] = 0.2, 0.9, 0.6, 0.1
+    assert stack_means([small, large.numpy()]) == pytest.approx((0.4, 0.5))
+    with pytest.raises(BadMaps, match="no map stacks"):
+        stack_means([])
+
+
+@pytest.mark.parametrize("metric, trivial, expected", [
+    (0.25, 0.5, 0.5), (0.5, 0.5, 0.0), (0.6, 0.5, -0.2), (0.0, 0.5, 1.0),
+    (0.3, 0.0, None), (None, 0.5, None), (0.3, None, None), (float("nan"), 0.5, None)])
+def test_skill(metric, trivial, expected):
+    assert skill(metric, trivial) == (pytest.approx(expected) if expected is not None else None)
+
+
+# --- ranking the error -------------------------------------------------------------------
+
+ERRORS = np.array([0.31, 0.12, 0.55, 0.08, 0.27, 0.9, 0.44, 0.19])
+
+
+def test_ranks_average_ties():
+    assert ranks([3.0, 1.0, 3.0, 2.0, 3.0]).tolist() == [4.0, 1.0, 4.0, 2.0, 4.0]
+    assert ranks([0.5]).tolist() == [1.0]
+
+
+def test_spearman_is_one_for_a_monotone_transform_and_matches_scipy():
+    from scipy.stats import spearmanr
+
+    assert spearman(ERRORS, np.exp(3 * ERRORS)) == pytest.approx(1.0)
+    assert spearman(torch.tensor(ERRORS), -ERRORS) == pytest.approx(-1.0)
+    tied = [1.0, 2.0, 2.0, 3.0, 5.0, 5.0, 5.0, 0.0]
+    assert spearman(tied, ERRORS) == pytest.approx(spearmanr(tied, ERRORS).statistic, abs=1e-12)
+    with pytest.raises(ValueError, match="same length"):
+        spearman([1.0, 2.0], [1.0])
+
+
+def test_a_perfect_ranking_has_zero_ause_and_full_capture():
+    curves = sparsification(2 * ERRORS + 1, ERRORS, steps=8)
+    assert curves["ause"] == pytest.approx(0.0, abs=1e-12)
+    assert curves["sigma"] == pytest.approx(curves["oracle"])
+    assert curves["fraction"][0] == 0.0 and curves["fraction"][-1] == pytest.approx(1 - 1 / len(ERRORS))
+    assert curves["oracle"][0] == pytest.approx(ERRORS.mean())
+    assert curves["oracle"][-1] == pytest.approx(ERRORS.min())  # one item left: the smallest error
+    assert all(a >= b for a, b in zip(curves["oracle"], curves["oracle"][1:]))
+    assert topk_capture(2 * ERRORS + 1, ERRORS, 3) == 1.0
+
+
+def test_a_reversed_ranking_is_worse_than_random():
+    curves = sparsification(-ERRORS, ERRORS, steps=8)
+    assert curves["ause"] > 2 * curves["ause_random"] > 0
+    assert curves["sigma"][-1] == pytest.approx(ERRORS.max())
+    assert topk_capture(-ERRORS, ERRORS, 2) == 0.0
+
+
+def test_a_constant_sigma_is_a_random_ranking():
+    curves = sparsification(np.zeros(len(ERRORS)), ERRORS, steps=8)
+    assert curves["sigma"] == pytest.approx([ERRORS.mean()] * 8)  # ties are removed at their mean error
+    assert curves["ause"] == pytest.approx(curves["ause_random"])
+
+
+def test_ause_random_is_the_area_to_the_flat_mean_curve():
+    curves = sparsification(ERRORS, ERRORS, steps=5)
+    x, gap = np.array(curves["fraction"]), ERRORS.mean() - np.array(curves["oracle"])
+    assert curves["ause_random"] == pytest.approx(float(((gap[1:] + gap[:-1]) / 2 * np.diff(x)).sum()))
+
+
+def test_topk_capture_counts_the_overlap():
+    sigma = np.array([0.9, 0.8, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6])  # top 2: items 0, 1
+    err = np.array([0.9, 0.1, 0.8, 0.2, 0.3, 0.4, 0.5, 0.6])  # worst 2: items 0, 2
+    assert topk_capture(sigma, err, 2) == 0.5
+    with pytest.raises(ValueError, match="k=9"):
+        topk_capture(sigma, err, 9)
+
+
+def test_sigma_brdf_quality_of_rows():
+    rows = [{"sigma_brdf": float(np.log(e)), "l_brdf": float(e)} for e in ERRORS]
+    rows.append({"sigma_brdf": None, "l_brdf": 0.5})  # unscored: left out
+    q = sigma_brdf_quality(rows, steps=6)
+    assert set(q) == {*QUALITY_KEYS, "sparsification"}
+    assert q["spearman_sigma_lbrdf"] == pytest.approx(1.0) and 0.9 < q["pearson_sigma_lbrdf"] < 1.0
+    assert q["ause"] == pytest.approx(0.0, abs=1e-12) and q["ause_random"] > 0
+    assert q["topk_k"] == 2 and q["topk_capture"] == 1.0  # round(8 / 4)
+    assert len(q["sparsification"]["sigma"]) == 6
+    assert sigma_brdf_quality(rows[:1]) == {**dict.fromkeys(QUALITY_KEYS), "sparsification": None}

@@ -109,6 +109,50 @@ def test_evaluate_held_out_json(run, library):
     assert [row["code"] for row in report["per_material"]] == held
     r = cli("evaluate", library, "--model", run, "--samples", "2")
     assert r.exit_code == 0 and "Pearson" in r.output and "l_brdf" in r.output
+    for words in ("trivial predictor", "skill", "Spearman", "AUSE of a random ranking", "top-4 capture"):
+        assert words in r.output, words
+    behind = [k for k, v in report["skill"].items() if v <= 0]
+    assert ("does not beat the trivial predictor" in r.output) == bool(behind)
+
+
+def test_evaluate_measures_the_trivial_predictor_and_sigma_against_error(run, library):
+    """The trivial predictor's numbers, recomputed here from the library's maps of the run's
+    training codes; the uncertainty summary from the per-material rows."""
+    import numpy as np
+    import torch
+
+    from umat_al import mapio
+    from umat_al.data import read_library
+    from umat_al.metrics import QUALITY_KEYS, table2
+
+    report = json.loads(cli("evaluate", library, "--model", run, "--samples", "3", "--json").output)
+    by_code = {p.code: p for p in read_library(library)}
+    record = json.loads((run / "heldout.json").read_text())
+    stacks = [mapio.read_maps(by_code[c].maps).to_array() for c in record["train"]]
+    rough, spec = (float(np.mean([m[ch].mean() for m in stacks])) for ch in (3, 4))
+    assert (report["trivial"]["roughness"], report["trivial"]["specular"]) == (pytest.approx(rough),
+                                                                                 pytest.approx(spec))
+    flat = []
+    for row in report["per_material"]:
+        gt = mapio.read_maps(by_code[row["code"]].maps).to_array()
+        constant = np.zeros_like(gt)
+        constant[2], constant[3], constant[4] = 1.0, rough, spec
+        flat.append(table2(torch.from_numpy(gt), torch.from_numpy(constant)))
+        assert row["trivial_l_brdf"] == pytest.approx(flat[-1]["l_brdf"], rel=1e-4)
+        assert row["trivial_angular_deg"] == pytest.approx(flat[-1]["angular_deg"], rel=1e-4)
+    trivial = report["trivial"]["metrics"]
+    assert trivial["l_brdf"] == pytest.approx(np.mean([f["l_brdf"] for f in flat]), rel=1e-4)
+    assert trivial["rho_roughness"] == 0.0  # a constant explains none of the truth's variation
+    for key in ("l_brdf", "angular_deg"):
+        assert report["skill"][key] == pytest.approx(1 - report["metrics"][key] / trivial[key])
+    assert set(QUALITY_KEYS) <= set(report) and report["topk_k"] == 4  # round(14 / 4)
+    assert -1 <= report["spearman_sigma_lbrdf"] <= 1 and 0 <= report["topk_capture"] <= 1
+    assert report["ause_random"] >= 0
+    curves = report["sparsification"]
+    assert len(curves["fraction"]) == len(curves["sigma"]) == len(curves["oracle"]) == 20
+    errors = [row["l_brdf"] for row in report["per_material"]]
+    assert curves["oracle"][0] == pytest.approx(np.mean(errors))
+    assert curves["oracle"][-1] == pytest.approx(min(errors))  # one material left: the best
 
 
 def test_evaluate_refuses_training_codes(run, library, tmp_path):
@@ -132,3 +176,28 @@ def test_evaluate_a_corrupt_model(run, library, tmp_path):
         weights.write_bytes(weights.read_bytes()[:100])
     r = cli("evaluate", library, "--model", copy, "--json")
     assert r.exit_code != 0 and "generator.safetensors" in r.output and "corrupt" in r.output
+
+
+def test_evaluate_on_a_library_without_the_training_materials(run, library, tmp_path):
+    """Another library holding only held-out materials: no trivial predictor (its constants are the
+    training materials' means), said so; the rest is measured as usual."""
+    import csv
+
+    held = json.loads((run / "heldout.json").read_text())["held_out"][:2]
+    with open(library / "manifest.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["code"] in held]
+    with open(tmp_path / "manifest.csv", "w", newline="") as fh:
+        out = csv.DictWriter(fh, fieldnames=["code", "family", "scan", "maps"])
+        out.writeheader()
+        out.writerows({**r, "scan": str(library / r["scan"]), "maps": str(library / r["maps"])} for r in rows)
+    codes = tmp_path / "codes.txt"
+    codes.write_text("\n".join(held) + "\n")
+    r = cli("evaluate", tmp_path, "--model", run, "--codes-file", codes, "--samples", "2")
+    assert r.exit_code == 0, r.output
+    assert "trivial predictor: n/a" in r.output and "does not beat" not in r.output
+    report = json.loads(cli("evaluate", tmp_path, "--model", run, "--codes-file", codes, "--samples", "2",
+                            "--json").output)
+    assert report["n"] == 2 and report["trivial"]["roughness"] is None
+    assert report["skill"] == {"l_brdf": None, "angular_deg": None}
+    assert all(row["trivial_l_brdf"] is None for row in report["per_material"])
+    assert report["topk_k"] == 1 and abs(report["spearman_sigma_lbrdf"]) == pytest.approx(1.0)  # two materials

@@ -34,20 +34,33 @@ def _sha(text: str) -> str:
 
 
 def _metrics(rng: random.Random, *, n_train: int, budget: float, level: float, picked: set[str],
-             families: dict[str, str]) -> dict:
+             families: dict[str, str], trivial: float | None = None) -> dict:
+    """A round's metrics as jobs.evaluate writes them; with `trivial` (the trivial predictor's error
+    as a multiple of the model's), the trivial predictor, the skill and the uncertainty quality too,
+    as rounds since issue 8 have them (without: an older round's)."""
     per = [{"code": c, "family": families[c], "l_brdf": level * (0.8 + 0.4 * rng.random()),
             "angular_deg": 30 * level * (0.8 + 0.4 * rng.random()), "rough_l1": 0.2 * rng.random(),
             "spec_l1": 0.1 * rng.random(), "sigma_brdf": -6 + level + 0.3 * rng.random()} for c in TEST]
     points = [{"code": c, "family": families[c], "x": rng.gauss(FAMILIES.index(families[c]), 0.3),
                "y": rng.gauss(0, 0.5), "picked": c in picked, "split": "test" if c in TEST else "pool"}
               for c in POOL + TEST]
-    return {"n_train": n_train, "budget": budget,
-            "test": {"l_brdf": float(np.mean([p["l_brdf"] for p in per])),
-                     "angular_deg": float(np.mean([p["angular_deg"] for p in per])),
-                     "rough_l1": 0.1 * level, "rough_rho": 0.5 + 0.1 * rng.random(), "spec_l1": 0.05 * level,
-                     "spec_rho": 0.4 + 0.1 * rng.random(), "artifact_rate": 0.1,
-                     "pearson_sigma_lbrdf": 0.3 + 0.2 * rng.random()},
-            "per_material": per,
+    test = {"l_brdf": float(np.mean([p["l_brdf"] for p in per])),
+            "angular_deg": float(np.mean([p["angular_deg"] for p in per])),
+            "rough_l1": 0.1 * level, "rough_rho": 0.5 + 0.1 * rng.random(), "spec_l1": 0.05 * level,
+            "spec_rho": 0.4 + 0.1 * rng.random(), "artifact_rate": 0.1,
+            "pearson_sigma_lbrdf": 0.3 + 0.2 * rng.random()}
+    extra = {}
+    if trivial is not None:
+        from umat_al.metrics import sigma_brdf_quality
+
+        for p in per:
+            p["trivial_l_brdf"], p["trivial_angular_deg"] = trivial * p["l_brdf"], trivial * p["angular_deg"]
+        test.update({f"trivial_{k}": trivial * test[k] for k in ("l_brdf", "angular_deg", "rough_l1", "spec_l1")})
+        test.update({"skill_l_brdf": 1 - 1 / trivial, "skill_angular_deg": 1 - 1 / trivial})
+        quality = sigma_brdf_quality(per)
+        extra["sparsification"] = quality.pop("sparsification")
+        test.update(quality)
+    return {"n_train": n_train, "budget": budget, "test": test, "per_material": per, **extra,
             "embedding": {"method": "pca", "points": points},
             "train_curve": [{"step": s, "loss_g": 1.0 / (1 + s), "loss_d": 0.7 - 0.001 * s} for s in range(0, 50, 5)],
             "model": {"preset": "tiny", "params": 123456, "checkpoint": "model/last.safetensors",
@@ -61,9 +74,10 @@ def _thumb(path: Path, seed: int) -> None:
 
 
 def build_lab(cat: Catalog, *, second_campaign: bool = True) -> dict[str, int]:
-    """Campaign `lab` (sigma_brdf, budgets 20/50/100): round 0 done with 2 measured picks, round 1
-    awaiting labels with 6 requested picks (thumbnails written), round 2 final (no picks) with
-    metrics.  With `second_campaign`, `base` (random) with two evaluated rounds.
+    """Campaign `lab` (sigma_brdf, budgets 20/50/100): round 0 done with 2 measured picks (its model
+    worse than the trivial predictor), round 1 awaiting labels with 6 requested picks (thumbnails
+    written), round 2 final (no picks) with metrics.  With `second_campaign`, `base` (random) with
+    two rounds evaluated before the trivial predictor was measured (older metrics).
     Returns round ids by name ("lab0", "lab1", "lab2", "base0", "base1")."""
     rng = random.Random(7)
     ids: dict[str, int] = {}
@@ -87,13 +101,13 @@ def build_lab(cat: Catalog, *, second_campaign: bool = True) -> dict[str, int]:
         camp = Campaign(name="lab", strategy="sigma_brdf", budgets=[20, 50, 100], preset="tiny", steps=50, seed=0)
         s.add(camp)
         s.flush()
-        plan = [(0, 20.0, "done", POOL[4:6], "measured", 0.30),
-                (1, 50.0, "awaiting_labels", POOL[6:12], "requested", 0.25),
-                (2, 100.0, "done", [], "requested", 0.20)]
-        for index, budget, state, picks, status, level in plan:
+        plan = [(0, 20.0, "done", POOL[4:6], "measured", 0.30, 0.95),
+                (1, 50.0, "awaiting_labels", POOL[6:12], "requested", 0.25, 1.25),
+                (2, 100.0, "done", [], "requested", 0.20, 1.5)]
+        for index, budget, state, picks, status, level, trivial in plan:
             rnd = Round(campaign_id=camp.id, index=index, budget=budget, strategy="sigma_brdf", state=state,
                         metrics=_metrics(rng, n_train=int(budget / 100 * len(POOL)), budget=budget, level=level,
-                                         picked=set(picks), families=families),
+                                         picked=set(picks), families=families, trivial=trivial),
                         timings={"train_s": 12.5 + index, "score_s": 3.25, "select_s": 0.01, "evaluate_s": 1.5})
             s.add(rnd)
             s.flush()
@@ -391,3 +405,84 @@ def test_cold_start_round_says_what_it_asked_for(lab):
                                "to reach 25% of the pool.")
     assert "Cold start: too few measured pool materials" in html
     assert html.count("<tr><td class=\"num\">") == 3  # the three picks
+
+
+# --- beside the trivial predictor; uncertainty against error ------------------------------
+
+def _png_width(uri: str) -> int:
+    import base64
+
+    return int.from_bytes(base64.b64decode(uri.split(",", 1)[1])[16:20], "big")
+
+
+def _sigma_figure(html: str) -> str:
+    return re.search(r'<img class="plot" alt="sigma_BRDF against L_BRDF[^"]*" src="([^"]+)"', html).group(1)
+
+
+def test_the_trivial_predictor_and_the_skill_stand_beside_the_model(written):
+    cat, ids, _ = written
+    html, data = _read(written, "lab1")
+    test = _round(cat, ids["lab1"]).metrics["test"]
+    header = re.search(r'<table id="metrics-table">\s*<tr>(.*?)</tr>', html, re.S).group(1)
+    assert header.index("this round") < header.index("trivial predictor") < header.index("skill")
+    row = re.search(r'<tr><td>L_BRDF.*?</tr>', html, re.S).group(0)
+    assert f'data-metric="trivial_l_brdf">{test["trivial_l_brdf"]:.4g}<' in row
+    assert f'class="num better" data-metric="skill_l_brdf">{test["skill_l_brdf"]:.3g}<' in row
+    assert data["behind_trivial"] == {} and 'id="trivial-banner"' not in html
+    assert f"skill over the trivial predictor {test['skill_l_brdf']:.3g} on L_BRDF and " \
+           f"{test['skill_angular_deg']:.3g} on angular error" in data["summary"]
+
+
+def test_a_model_behind_the_trivial_predictor_gets_a_red_banner_at_the_top(lab):
+    cat, ids = lab
+    html, data = _write(cat, ids["lab0"])
+    test = _round(cat, ids["lab0"]).metrics["test"]
+    assert test["skill_l_brdf"] < 0 and test["skill_angular_deg"] < 0
+    assert data["behind_trivial"] == {"L_BRDF": test["skill_l_brdf"], "angular error": test["skill_angular_deg"]}
+    banner = re.search(r'<p class="alarm" id="trivial-banner">(.*?)</p>', html, re.S)
+    assert banner and html.index('id="trivial-banner"') < html.index('id="summary"')
+    words = " ".join(banner.group(1).split())
+    assert words.startswith("This round's model does not beat the trivial predictor")
+    assert f"L_BRDF (skill {test['skill_l_brdf']:.3g}) and angular error (skill {test['skill_angular_deg']:.3g})" \
+           in words
+    assert 'class="num worse" data-metric="skill_angular_deg"' in html
+    assert ".alarm {" in html  # red: report.css is inlined
+
+
+def test_only_the_metric_behind_is_named_in_the_banner(lab):
+    cat, ids = lab
+    with cat.session() as s:
+        rnd = s.get(Round, ids["lab1"])
+        rnd.metrics = {**rnd.metrics, "test": {**rnd.metrics["test"], "skill_angular_deg": 0.0}}
+    html, data = _write(cat, ids["lab1"])
+    assert data["behind_trivial"] == {"angular error": 0.0}
+    banner = " ".join(re.search(r'id="trivial-banner">(.*?)</p>', html, re.S).group(1).split())
+    assert "on angular error (skill 0)" in banner and "L_BRDF (skill" not in banner
+
+
+def test_uncertainty_panel_has_every_measure_and_the_sparsification_plot(written):
+    cat, ids, _ = written
+    html, data = _read(written, "lab1")
+    metrics = _round(cat, ids["lab1"]).metrics
+    panel = re.search(r'<section id="sigma-error">(.*?)</section>', html, re.S).group(1)
+    for key in ("spearman_sigma_lbrdf", "ause", "ause_random", "topk_capture"):
+        assert f'data-metric="{key}">{metrics["test"][key]:.4g}<' in panel, key
+    assert f'id="pearson">{metrics["test"]["pearson_sigma_lbrdf"]:.4g}<' in panel
+    k = metrics["test"]["topk_k"]
+    assert f'top-<span data-metric="topk_k">{k}</span> capture' in panel and f"chance: {k / 6:.2g}" in panel
+    assert data["metrics"]["sparsification"] == metrics["sparsification"]
+    assert _png_width(_sigma_figure(html)) == 1150  # the scatter and the sparsification curves side by side
+    assert html.count('<img class="plot"') == 5
+
+
+def test_an_older_round_without_these_measures_still_renders(written):
+    cat, ids, _ = written
+    html, data = _read(written, "base1")
+    assert "trivial_l_brdf" not in _round(cat, ids["base1"]).metrics["test"]
+    for key in ("trivial_l_brdf", "trivial_angular_deg", "skill_l_brdf", "spearman_sigma_lbrdf", "ause",
+                "topk_capture"):
+        assert f'data-metric="{key}">—<' in html, key
+    assert data["behind_trivial"] == {} and 'id="trivial-banner"' not in html
+    assert data["metrics"]["sparsification"] is None and "No sparsification curve was recorded" in html
+    assert _png_width(_sigma_figure(html)) == 600  # the scatter alone
+    assert "skill over the trivial predictor" not in data["summary"]

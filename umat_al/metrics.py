@@ -9,12 +9,19 @@ Map stacks are (5,H,W) tensors in umat_al.maps.CHANNELS order (n_x, n_y, n_z, ro
 - `table2`: the row of the paper's ablation table for one material, keys `TABLE2_KEYS`.
 - `artifacts`: the artifact detector (homogeneity, its ratio to the scan's, inverse mutual
   information; a map has artifacts when 2 of its 3 measures exceed `ARTIFACT_THRESHOLDS`).
+- `trivial_maps`, `stack_means`, `skill`: the trivial predictor (flat normals, the pool's mean
+  roughness and specular everywhere) and a model's margin over it, 1 − metric/metric_trivial.
+- `spearman`, `sparsification`, `topk_capture`, `sigma_brdf_quality`: how well an uncertainty
+  ranks the error over materials (rank correlation, the sparsification curve and its area AUSE,
+  the share of the k worst materials among the k most uncertain).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -201,3 +208,154 @@ def artifacts(scan: torch.Tensor, pred: torch.Tensor, *, ppi: float | None = Non
         out[name] = {"e1": e[0], "e2": e[1], "e3": e[2], "exceeds": exceeds, "artifact": sum(exceeds) >= 2}
     out["artifact"] = any(out[name]["artifact"] for name in _CHANNEL)
     return out
+
+
+# --- the trivial predictor ---------------------------------------------------------------
+
+#: The metrics whose skill over the trivial predictor every evaluation reports.
+SKILL_KEYS = ("l_brdf", "angular_deg")
+
+
+def trivial_maps(like: torch.Tensor, roughness: float, specular: float) -> torch.Tensor:
+    """The trivial predictor's (5,H,W) stack, of the shape, float dtype and device of the stack
+    `like`: flat normals (0, 0, 1), and `roughness` and `specular` everywhere."""
+    if like.ndim != 3 or like.shape[0] != 5:
+        raise BadMaps(f"trivial_maps: map stack has shape {tuple(like.shape)}, expected (5, H, W)")
+    out = torch.zeros(like.shape, dtype=like.dtype if like.is_floating_point() else torch.float32,
+                      device=like.device)
+    out[2], out[3], out[4] = 1.0, roughness, specular
+    return out
+
+
+def stack_means(stacks: Iterable) -> tuple[float, float]:
+    """(mean roughness, mean specular) over (5,H,W) stacks (arrays or tensors), each stack weighted
+    equally whatever its size: the trivial predictor's constants for a pool."""
+    means = []
+    for m in stacks:
+        if m.ndim != 3 or m.shape[0] != 5:
+            raise BadMaps(f"stack_means: map stack has shape {tuple(m.shape)}, expected (5, H, W)")
+        means.append([float(np.asarray(m[c], dtype=np.float64).mean()) for c in (3, 4)])
+    if not means:
+        raise BadMaps("stack_means: no map stacks to average (the trivial predictor needs measured materials)")
+    roughness, specular = np.mean(means, axis=0)
+    return float(roughness), float(specular)
+
+
+def _finite(value) -> bool:
+    return value is not None and not isinstance(value, bool) and math.isfinite(float(value))
+
+
+def skill(metric: float | None, trivial: float | None) -> float | None:
+    """1 − metric/trivial: 1 for a perfect model, 0 for one no better than the trivial predictor,
+    negative for a worse one.  None when either is missing or non-finite, or `trivial` is 0."""
+    if not (_finite(metric) and _finite(trivial)) or float(trivial) == 0.0:
+        return None
+    return 1.0 - float(metric) / float(trivial)
+
+
+# --- how well an uncertainty ranks the error ---------------------------------------------
+
+#: sigma_brdf_quality's scalar keys (Round.metrics["test"] and `umat-al evaluate` use these names).
+QUALITY_KEYS = ("pearson_sigma_lbrdf", "spearman_sigma_lbrdf", "ause", "ause_random", "topk_capture", "topk_k")
+
+
+def _vectors(a, b) -> tuple[np.ndarray, np.ndarray]:
+    """Two equally long, non-empty, finite float64 vectors from sequences, arrays or tensors."""
+    x, y = (np.asarray(v.detach().cpu() if isinstance(v, torch.Tensor) else v, dtype=np.float64).reshape(-1)
+            for v in (a, b))
+    if x.size != y.size or not x.size:
+        raise ValueError(f"need two non-empty vectors of the same length, got {x.size} and {y.size} values")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        raise ValueError("values must be finite (leave out the items without a σ or an error)")
+    return x, y
+
+
+def ranks(x) -> np.ndarray:
+    """1-based ranks of a vector's values; tied values get the mean of the ranks they span."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    order = np.argsort(x, kind="stable")
+    ordered = x[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+    ends = np.r_[starts[1:], x.size]
+    out = np.empty(x.size)
+    out[order] = np.repeat((starts + ends + 1) / 2, ends - starts)
+    return out
+
+
+def spearman(a, b) -> float:
+    """Spearman's rank correlation: Pearson ρ of the average ranks (ties share their mean rank)."""
+    x, y = _vectors(a, b)
+    return pearson(torch.from_numpy(ranks(x)), torch.from_numpy(ranks(y)))
+
+
+def _tie_means(sigma: np.ndarray, err: np.ndarray) -> np.ndarray:
+    """Each error replaced by the mean error of the items of equal σ: removing part of a tie
+    group then removes its expected error under a random tie-break."""
+    _, group = np.unique(sigma, return_inverse=True)
+    return (np.bincount(group, weights=err) / np.bincount(group))[group]
+
+
+def _remaining_means(ordered: np.ndarray, removed: np.ndarray) -> np.ndarray:
+    """Mean of `ordered[k:]` for every k in `removed` (each k < len(ordered))."""
+    tail = np.cumsum(ordered[::-1])[::-1]
+    return tail[removed] / (ordered.size - removed)
+
+
+def _area(y: np.ndarray, x: np.ndarray) -> float:
+    """The trapezoid rule's integral of y over x."""
+    return float(((y[1:] + y[:-1]) / 2 * np.diff(x)).sum())
+
+
+def sparsification(sigma, err, *, steps: int = 20) -> dict:
+    """The sparsification curve of an uncertainty `sigma` over n items with errors `err`: the
+    mean error of the items left after removing the fraction f with the highest σ, at `steps`
+    fractions from 0 to 1 − 1/n (⌊f·n⌋ items removed; one is left at the end).  Tied σ are
+    removed in the expected order of a random tie-break.  The oracle curve removes by the error.
+
+    Returns {"fraction", "sigma", "oracle"} (lists of floats), "ause" (the area between the σ and
+    the oracle curves by trapezoids over the fractions: 0 when σ orders the errors perfectly)
+    and "ause_random" (that area for a random ordering, whose expected curve is flat at the mean
+    error): σ ranks the errors better than chance where ause < ause_random.
+    """
+    s, e = _vectors(sigma, err)
+    if steps < 2:
+        raise ValueError(f"sparsification: steps={steps}; need at least 2 fractions")
+    n = e.size
+    fraction = np.linspace(0.0, 1.0 - 1.0 / n, steps)
+    removed = np.floor(fraction * n + 1e-9).astype(np.int64)
+    by_sigma = _remaining_means(_tie_means(s, e)[np.argsort(-s, kind="stable")], removed)
+    oracle = _remaining_means(np.sort(e)[::-1], removed)
+    return {"fraction": fraction.tolist(), "sigma": by_sigma.tolist(), "oracle": oracle.tolist(),
+            "ause": _area(by_sigma - oracle, fraction), "ause_random": _area(e.mean() - oracle, fraction)}
+
+
+def topk_capture(sigma, err, k: int) -> float:
+    """The share of the k items of largest error that are among the k of largest σ (ties broken
+    by position: the earlier item ranks higher)."""
+    s, e = _vectors(sigma, err)
+    if not 1 <= k <= e.size:
+        raise ValueError(f"topk_capture: k={k}, expected 1 <= k <= {e.size} (the number of items)")
+    worst, flagged = (np.argsort(-v, kind="stable")[:k] for v in (e, s))
+    return np.intersect1d(worst, flagged).size / k
+
+
+def sigma_brdf_quality(rows: Sequence[Mapping], *, steps: int = 20) -> dict:
+    """How well σ_BRDF tracks L_BRDF over materials: `rows` hold "sigma_brdf" and "l_brdf" (rows
+    where either is missing or non-finite are left out).
+
+    Returns QUALITY_KEYS: Pearson and Spearman of σ_BRDF against L_BRDF, the sparsification
+    curve's AUSE and the random ordering's, the share of the k = max(1, round(n/4)) worst
+    materials that the k highest σ_BRDF catch, and k; and "sparsification", the curves
+    ({"fraction", "sigma", "oracle"}).  With fewer than 2 usable rows every value is None.
+    """
+    usable = [(r["sigma_brdf"], r["l_brdf"]) for r in rows
+              if _finite(r.get("sigma_brdf")) and _finite(r.get("l_brdf"))]
+    if len(usable) < 2:
+        return {**dict.fromkeys(QUALITY_KEYS), "sparsification": None}
+    sigma, err = np.array(usable, dtype=np.float64).T
+    k = max(1, round(len(usable) / 4))
+    curves = sparsification(sigma, err, steps=steps)
+    return {"pearson_sigma_lbrdf": pearson(torch.from_numpy(sigma), torch.from_numpy(err)),
+            "spearman_sigma_lbrdf": spearman(sigma, err), "ause": curves.pop("ause"),
+            "ause_random": curves.pop("ause_random"), "topk_capture": topk_capture(sigma, err, k), "topk_k": k,
+            "sparsification": curves}

@@ -107,21 +107,28 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
              samples: Annotated[int, typer.Option(min=2, help="MC-Dropout samples for σ_BRDF.")] = 20,
              tile: Annotated[int, typer.Option(min=16, help="Tile side, px.")] = 512,
              json_out: JsonOption = False) -> None:
-    """Table-2 metrics, artifact rate and Pearson(σ_BRDF, L_BRDF) on held-out materials.
+    """Table-2 metrics and artifact rate on held-out materials, beside the trivial predictor's (flat
+    normals, the training materials' mean roughness and specular) with the skill 1 − metric/trivial;
+    and how well σ_BRDF tracks L_BRDF: Pearson, Spearman, AUSE against a random ranking's, top-k capture.
 
     Example: umat-al evaluate library --model runs/small --json
     """
     from umat_al.checkpoint import load_generator
     from umat_al.data import read_library
-    from umat_al.infer import evaluate_pairs, held_out_pairs
+    from umat_al.infer import evaluate_pairs, held_out_pairs, trivial_levels
 
     generator = load_generator(model)
-    pairs = held_out_pairs(read_library(data_dir), model, codes_file=codes_file)
+    library = read_library(data_dir)
+    pairs = held_out_pairs(library, model, codes_file=codes_file)
+    trivial = trivial_levels(library, model)
+
     def show(done: int, total: int, row: dict) -> None:
-        err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}, "
+        flat = "" if row["trivial_l_brdf"] is None else f" (trivial {row['trivial_l_brdf']:.4f})"
+        err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}{flat}, "
                           f"σ_BRDF {row['sigma_brdf']:.3f}", highlight=False)
 
-    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, progress=None if json_out else show)
+    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, trivial=trivial,
+                            progress=None if json_out else show)
     report["model"] = generator.checkpoint
     if json_out:
         console.print_json(json.dumps(report))
@@ -129,15 +136,43 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
     _print_report(report)
 
 
+def _num(value, digits: int = 4) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
 def _print_report(report: dict) -> None:
     from rich.table import Table
 
+    trivial = report["trivial"]
     table = Table(title=f"{report['n']} held-out materials, model step {report['model']['step']}")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
+    for header in ("metric", "model", "trivial predictor", "skill"):
+        table.add_column(header, justify="left" if header == "metric" else "right")
     for key, value in report["metrics"].items():
-        table.add_row(key, f"{value:.4f}")
-    table.add_row("artifact rate", f"{report['artifact_rate']:.3f}")
-    rho = report["pearson_sigma_lbrdf"]
-    table.add_row("Pearson(σ_BRDF, L_BRDF)", "n/a" if rho is None else f"{rho:.3f}")
+        table.add_row(key, f"{value:.4f}", _num(trivial["metrics"][key]),
+                      _num(report["skill"][key], 3) if key in report["skill"] else "")
+    table.add_row("artifact rate", f"{report['artifact_rate']:.3f}", "", "")
     console.print(table)
+    if trivial["roughness"] is None:
+        console.print("trivial predictor: n/a (none of the run's training materials is in this library, so their "
+                      "mean roughness and specular are unknown)", highlight=False, soft_wrap=True)
+    else:
+        console.print(f"trivial predictor: flat normals, roughness {trivial['roughness']:.3f} and specular "
+                      f"{trivial['specular']:.3f} everywhere (the training materials' means); "
+                      f"skill = 1 − model/trivial (≤ 0: no better than the trivial predictor)",
+                      highlight=False, soft_wrap=True)
+    sigma = Table(title="σ_BRDF against L_BRDF")
+    sigma.add_column("measure")
+    sigma.add_column("value", justify="right")
+    sigma.add_row("Pearson(σ_BRDF, L_BRDF)", _num(report["pearson_sigma_lbrdf"], 3))
+    sigma.add_row("Spearman(σ_BRDF, L_BRDF)", _num(report["spearman_sigma_lbrdf"], 3))
+    sigma.add_row("AUSE (0: σ_BRDF orders the errors perfectly)", _num(report["ause"]))
+    sigma.add_row("AUSE of a random ranking", _num(report["ause_random"]))
+    k = report["topk_k"]
+    sigma.add_row(f"top-{k} capture (share of the {k} worst among the {k} highest σ_BRDF)"
+                  if k else "top-k capture", _num(report["topk_capture"], 3))
+    console.print(sigma)
+    behind = [f"{key} (skill {value:.3g})" for key, value in report["skill"].items()
+              if value is not None and value <= 0]
+    if behind:
+        err_console.print(f"warning: the model does not beat the trivial predictor on {' and '.join(behind)}",
+                          style="yellow", markup=False, highlight=False, soft_wrap=True)
