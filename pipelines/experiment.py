@@ -1,21 +1,30 @@
-"""The paper's active-learning experiment (§6.5): one campaign per strategy, one comparison.
+"""The paper's active-learning experiment (§6.5): one campaign per strategy and seed, one comparison.
 
 `run_experiment` imports a library (every scan, and the measurements of the test split only),
-creates one campaign per strategy with the same budgets, preset, steps and seed, and drives
+creates one campaign per (strategy, seed) with the same budgets, preset and steps, and drives
 them round by round with the simulated gonioreflectometer (`pipelines.simulate_lab`), taking
-the campaigns in turn so that, if it is stopped, every strategy has reached about the same
-budget.  All campaigns share one catalog with `labels="campaign"`: a campaign trains only on
-the materials it requested itself (see `pipelines.campaigns`), so a measurement revealed for
-one strategy never leaks into another's training set, and every cold start is the same
-seeded, family-stratified pick.  Run again, it carries on where it stopped (finished rounds
-are not redone) and rewrites the comparison report:
-`runs_dir(cat)/experiment-<name>/experiment_report.html` and `.json`.
+the campaigns in turn so that, if it is stopped, every one has reached about the same budget.
+All campaigns share one catalog with `labels="campaign"`: a campaign trains only on the
+materials it requested itself (see `pipelines.campaigns`), so a measurement revealed for one
+strategy never leaks into another's training set.
+
+Seeds.  Every campaign of a seed has that seed, so its cold start is the same seeded,
+family-stratified pick for every strategy (the comparison checks it), and a round that trains
+on the very same materials as a round of another strategy of that seed (the first round, on
+the cold start; the last, on the whole pool) reuses that round's model instead of training
+it again (`pipelines.shared_models`).  With one seed the campaigns are named
+`<name>-<strategy>` (as before seeds existed), with several `<name>-<strategy>-s<seed>`.
+Each campaign records the experiment's name and seeds in its settings (`"experiment"`), so a
+run with other seeds for an existing experiment is refused.
+
+Run again, it carries on where it stopped (finished rounds are not redone) and rewrites the
+comparison report: `runs_dir(cat)/experiment-<name>/experiment_report.html` and `.json`
+(`pipelines.comparison`).
 """
 
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import subprocess
@@ -25,57 +34,106 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from sqlalchemy import select
 
 from catalog.db import Catalog, init_catalog
-from catalog.models import Campaign, Material, Measurement, Round, Selection
-from pipelines import plots
-from pipelines.campaigns import DEFAULT_STEPS, check_budgets, create_campaign
+from catalog.models import Campaign, Material, Measurement, Round
+from pipelines import shared_models
+from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign
+from pipelines.comparison import METHOD, Unit, write_report
 from pipelines.importing import import_measurements, import_scans
-from pipelines.report import dump_json, fmt, render, write_atomic
 from pipelines.rounds import COLD_START, run as run_rounds
 from pipelines.simulate_lab import simulate_lab
-from pipelines.workspace import round_dir, runs_dir
 from umat_al.errors import BadManifest, UmatError
-from umat_al.strategies import get_strategy
+from umat_al.strategies import STRATEGIES, get_strategy
 
 Log = Callable[[str], None]
-METHOD, BASELINE = "sigma_brdf", "random"
-#: The metrics a strategy is judged on (pearson_sigma_lbrdf describes the model, not the picks).
-JUDGED = ("l_brdf", "angular_deg", "rough_l1", "spec_l1", "rough_rho", "spec_rho")
-#: Judged metrics that are means over the test materials: their difference gets a paired bootstrap CI.
-PAIRED = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
-BOOTSTRAP = 2000
+BASELINE = "random"
+#: The key of Campaign.settings that says which experiment (name, seeds) a campaign belongs to.
+EXPERIMENT_KEY = "experiment"
 
 
 class ExperimentMismatch(UmatError):
     """An experiment of that name exists with other settings (or the catalog holds other materials)."""
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0,1,2' -> [0, 1, 2], checked by `check_seeds`."""
+    items = [v.strip() for v in text.split(",")]
+    if not any(items):
+        raise UmatError(f"--seeds {text!r}: give at least one seed, comma-separated (--seeds 0,1,2)")
+    try:
+        seeds = [int(v) for v in items if v]
+    except ValueError:
+        raise UmatError(f"--seeds {text!r}: expected comma-separated whole numbers like 0,1,2") from None
+    return check_seeds(seeds)
+
+
+def check_seeds(seeds: list[int]) -> list[int]:
+    """The seeds of an experiment: at least one, none negative, none twice."""
+    shown = ",".join(str(s) for s in seeds)
+    if not seeds:
+        raise UmatError("--seeds: the list is empty; give at least one seed (--seeds 0,1,2)")
+    negative = [s for s in seeds if s < 0]
+    if negative:
+        raise UmatError(f"--seeds {shown}: {negative[0]} is negative; seeds are whole numbers >= 0")
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        raise UmatError(f"--seeds {shown}: seed {twice[0]} is given twice; each seed runs every strategy "
+                        f"once, so give each seed once")
+    return list(seeds)
+
+
 @dataclass
 class ExperimentConfig:
+    """Everything an experiment is run with (what `umat-al experiment` parses)."""
+
     library: Path
     strategies: list[str] = field(default_factory=lambda: [METHOD, BASELINE, "sigma_normals", "sigma_rough",
                                                            "sigma_spec"])
     budgets: list[float] = field(default_factory=lambda: [10.0, 20.0, 40.0, 60.0, 80.0, 100.0])
-    preset: str = "small"
+    preset: str = DEFAULT_PRESET
     steps: int | None = None
     seed: int = 0
+    seeds: list[int] | None = None  # every strategy with each of these seeds (checked); None: [seed]
     name: str | None = None
     db: str | None = None          # default: ./experiment-<name>.db
     settings: dict[str, Any] = field(default_factory=dict)  # Campaign.settings (samples, train.batch, …)
+    units: list[tuple[str, int]] | None = None  # the (strategy, seed) campaigns this process drives; None: all
 
     @property
     def experiment(self) -> str:
+        """The experiment's name: --name, else the library folder's."""
         return self.name or Path(self.library).resolve().name
 
-    def campaign(self, strategy: str) -> str:
-        return f"{self.experiment}-{strategy}"
+    @property
+    def seed_list(self) -> list[int]:
+        """The experiment's seeds, in increasing order (the order given does not matter)."""
+        return sorted(self.seeds) if self.seeds is not None else [self.seed]
+
+    def campaign(self, strategy: str, seed: int | None = None) -> str:
+        """The campaign of `strategy` with `seed`: `<name>-<strategy>`, and `-s<seed>` with several seeds."""
+        seeds = self.seed_list
+        seed = seeds[0] if seed is None else seed
+        return f"{self.experiment}-{strategy}" if len(seeds) == 1 else f"{self.experiment}-{strategy}-s{seed}"
+
+    def all_units(self) -> list[Unit]:
+        """Every (strategy, seed) campaign, seed by seed: the order rounds are taken in."""
+        return [Unit(strategy, seed, self.campaign(strategy, seed))
+                for seed in self.seed_list for strategy in self.strategies]
+
+    def driven(self) -> list[Unit]:
+        """The campaigns this process drives: all, or a worker's share."""
+        if self.units is None:
+            return self.all_units()
+        mine = {(str(st), int(seed)) for st, seed in self.units}
+        return [u for u in self.all_units() if (u.strategy, u.seed) in mine]
 
 
 @dataclass
 class ExperimentResult:
+    """Where the comparison report is, and what it concluded."""
+
     html: Path
     json: Path
     url: str
@@ -84,6 +142,7 @@ class ExperimentResult:
 
 
 def _manifest(library: Path) -> Path:
+    """The library's manifest.csv (BadManifest, with how to make one, where there is none)."""
     manifest = library / "manifest.csv" if library.is_dir() else library
     if not manifest.is_file():
         raise BadManifest(f"{manifest}: no such manifest; --library is a folder with manifest.csv "
@@ -92,6 +151,7 @@ def _manifest(library: Path) -> Path:
 
 
 def _check(config: ExperimentConfig) -> None:
+    """Refuse settings that cannot work, before anything is written."""
     if not config.strategies:
         raise UmatError("give at least one strategy (--strategies sigma_brdf,random)")
     if len(set(config.strategies)) != len(config.strategies):
@@ -99,6 +159,7 @@ def _check(config: ExperimentConfig) -> None:
     for name in config.strategies:
         get_strategy(name)  # UnknownStrategy lists the known ones
     check_budgets(config.budgets)
+    check_seeds(list(config.seeds) if config.seeds is not None else [config.seed])
 
 
 def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
@@ -128,38 +189,94 @@ def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
     return {"pool": len(mats) - len(test), "test": len(test)}
 
 
-def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) -> list[str]:
-    """One campaign per strategy, created or (when re-run) checked to be the same experiment."""
-    names = []
-    want = {"budgets": [float(b) for b in config.budgets], "preset": config.preset, "steps": steps,
-            "seed": config.seed, "settings": {"labels": "campaign", **config.settings}}
-    for strategy in config.strategies:
-        name = config.campaign(strategy)
+# --- the campaigns -------------------------------------------------------------------------------
+
+def _seeds_text(seeds: list[int]) -> str:
+    """Seeds as the command line gives them: `--seed 3` or `--seeds 0,1,2`."""
+    return f"--seed {seeds[0]}" if len(seeds) == 1 else f"--seeds {','.join(str(s) for s in seeds)}"
+
+
+def recorded_seeds(cat: Catalog, experiment: str) -> list[int] | None:
+    """The seeds an existing experiment was run with (None: no campaign of it yet).
+
+    Read from the campaigns' `"experiment"` setting; a campaign made before seeds existed
+    (named `<experiment>-<strategy>`, without that setting) records its one seed.
+    """
+    legacy = {f"{experiment}-{strategy}" for strategy in STRATEGIES}
+    found: list[list[int]] = []
+    with cat.session() as s:
+        for camp in s.scalars(select(Campaign).order_by(Campaign.id)):
+            record = (camp.settings or {}).get(EXPERIMENT_KEY)
+            if isinstance(record, dict) and record.get("name") == experiment:
+                found.append([int(x) for x in record.get("seeds", [])])
+            elif record is None and camp.name in legacy and (camp.settings or {}).get("labels") == "campaign":
+                found.append([camp.seed])
+    if not found:
+        return None
+    if any(seeds != found[0] for seeds in found):
+        raise ExperimentMismatch(f"experiment {experiment}: its campaigns record different seeds "
+                                 f"({'; '.join(_seeds_text(x) for x in found)}); pick another --name or --db")
+    return found[0]
+
+
+def _check_seeds_unchanged(cat: Catalog, config: ExperimentConfig) -> None:
+    """Refuse to carry on an existing experiment with other seeds."""
+    have = recorded_seeds(cat, config.experiment)
+    if have is not None and have != config.seed_list:
+        raise ExperimentMismatch(f"experiment {config.experiment} was run with {_seeds_text(have)} "
+                                 f"(asked: {_seeds_text(config.seed_list)}); run again with {_seeds_text(have)} "
+                                 f"to carry on, or pick another --name or --db for other seeds")
+
+
+def _wanted(config: ExperimentConfig, steps: int, seed: int) -> dict[str, Any]:
+    """The settings a campaign of this experiment with `seed` has (what a re-run compares)."""
+    record = {"name": config.experiment, "seeds": config.seed_list}
+    return {"budgets": [float(b) for b in config.budgets], "preset": config.preset, "steps": steps, "seed": seed,
+            "settings": {"labels": "campaign", **config.settings, EXPERIMENT_KEY: record}}
+
+
+def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
+    """An existing campaign's settings, in `_wanted`'s form."""
+    settings = dict(camp.settings or {})
+    if EXPERIMENT_KEY not in settings and len(want["settings"][EXPERIMENT_KEY]["seeds"]) == 1:
+        settings[EXPERIMENT_KEY] = want["settings"][EXPERIMENT_KEY]  # made before seeds were recorded
+    return {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset, "steps": camp.steps,
+            "seed": camp.seed, "settings": settings}
+
+
+def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) -> list[Unit]:
+    """One campaign per (strategy, seed), created or (when re-run) checked to be the same experiment."""
+    _check_seeds_unchanged(cat, config)
+    units = config.all_units()
+    for unit in units:
+        want = _wanted(config, steps, unit.seed)
         with cat.session() as s:
-            camp = s.scalar(select(Campaign).where(Campaign.name == name))
-            have = None if camp is None else {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset,
-                                              "steps": camp.steps, "seed": camp.seed,
-                                              "settings": dict(camp.settings or {})}
+            camp = s.scalar(select(Campaign).where(Campaign.name == unit.campaign))
+            have = None if camp is None else _have(camp, want)
+            strategy = None if camp is None else camp.strategy
         if camp is None:
-            create_campaign(cat, name, strategy=strategy, budgets=config.budgets, preset=config.preset,
-                            steps=steps, seed=config.seed, labels="campaign", settings=config.settings,
+            create_campaign(cat, unit.campaign, strategy=unit.strategy, budgets=config.budgets,
+                            preset=config.preset, steps=steps, seed=unit.seed, labels="campaign",
+                            settings={**config.settings, EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]},
                             actor="experiment")
-            log(f"campaign {name}: created ({strategy})")
-        elif have != want or camp.strategy != strategy:
+            log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})")
+        elif have != want or strategy != unit.strategy:
             differ = ", ".join(f"{k} {have[k]} (asked: {want[k]})" for k in want if have[k] != want[k])
-            raise ExperimentMismatch(f"campaign {name} exists with other settings: {differ or camp.strategy}; "
+            raise ExperimentMismatch(f"campaign {unit.campaign} exists with other settings: {differ or strategy}; "
                                      f"re-run with the same settings to carry on, or pick another --name or --db")
-        names.append(name)
-    return names
+    return units
 
 
 def _finished(cat: Catalog, name: str) -> bool:
+    """Whether the campaign has done the round of its last budget."""
     with cat.session() as s:
         camp = s.scalar(select(Campaign).where(Campaign.name == name))
         last = s.scalar(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index.desc()).limit(1))
         return bool(last and last.state == "done" and last.strategy != COLD_START
                     and last.budget >= max(camp.budgets))
 
+
+# --- driving the rounds ----------------------------------------------------------------------------
 
 def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
     """One round of one campaign: run it until it waits for labels, then measure them. True if finished."""
@@ -180,11 +297,32 @@ def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
     return False
 
 
+def _turn(cat: Catalog, todo: list[str], siblings: dict[str, list[str]], library: Path, *, log: Log) -> list[str]:
+    """Every campaign of `todo` one round; returns those not finished.
+
+    Before its round, a campaign adopts the models of its siblings (same seed) that trained on
+    the very materials it is about to train on (`shared_models.reuse`).  One whose next model
+    a sibling is training right now, in another process, goes last and waits for it.
+    """
+    later = [n for n in todo if shared_models.being_trained(cat, n, siblings[n])]
+    finished = set()
+    for name in [n for n in todo if n not in later] + later:
+        shared_models.reuse(cat, name, siblings[name], wait=name in later, log=log)
+        if _advance(cat, name, library, log=log):
+            finished.add(name)
+    return [n for n in todo if n not in finished]
+
+
+def _siblings(units: list[Unit]) -> dict[str, list[str]]:
+    """Each campaign's campaigns of the same seed (the ones whose models it may reuse)."""
+    return {u.campaign: [v.campaign for v in units if v.seed == u.seed and v.campaign != u.campaign] for u in units}
+
+
 def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None, jobs: int = 1,
                    report: bool = True) -> ExperimentResult | None:
     """Import, create, drive every campaign to its last budget, and write the comparison report.
 
-    `jobs` > 1 drives the campaigns in that many worker processes (the strategies dealt out
+    `jobs` > 1 drives the campaigns in that many worker processes (the campaigns dealt out
     among them, one torch thread each), which share nothing but the catalog; the rounds are
     the same as with one process.  `report=False` (the workers) writes no comparison report.
     """
@@ -196,186 +334,68 @@ def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None, jobs:
     cat = init_catalog(config.db or f"experiment-{config.experiment}.db")
     try:
         import_library(cat, library, log=log)
-        names = _campaigns(cat, config, config.steps or DEFAULT_STEPS, log=log)
-        todo = [n for n in names if not _finished(cat, n)]
+        units = _campaigns(cat, config, config.steps or DEFAULT_STEPS, log=log)
+        siblings = _siblings(units)
+        todo = [u.campaign for u in config.driven() if not _finished(cat, u.campaign)]
         if jobs > 1 and len(todo) > 1:
-            _workers(config, cat.url, [s for s, n in zip(config.strategies, names) if n in todo], jobs, log=log)
+            _workers(config, cat.url, [u for u in config.driven() if u.campaign in todo], jobs, log=log)
             todo = []
-        while todo:  # in turns: every strategy one round, then the next round of each
-            todo = [n for n in todo if not _advance(cat, n, library, log=log)]
+        while todo:  # in turns: every campaign one round, then the next round of each
+            todo = _turn(cat, todo, siblings, library, log=log)
             if report:
-                _write_report(cat, config.experiment, names)  # partial results after every turn
+                write_report(cat, config.experiment, units)  # partial results after every turn
         if not report:
             return None
-        html, data = _write_report(cat, config.experiment, names)
+        html, data = write_report(cat, config.experiment, units)
         return ExperimentResult(html=html, json=html.with_suffix(".json"), url=cat.url,
-                                finished=all(_finished(cat, n) for n in names), beats_random=data["beats_random"])
+                                finished=all(_finished(cat, u.campaign) for u in units),
+                                beats_random=data["beats_random"])
     finally:
         cat.close()
 
 
-def _workers(config: ExperimentConfig, url: str, strategies: list[str], jobs: int, *, log: Log) -> None:
-    """Drive `strategies` in `jobs` worker processes (`python -m pipelines.experiment CONFIG`)."""
-    groups = [g for g in (strategies[i::jobs] for i in range(jobs)) if g]
+def deal(units: list[Unit], jobs: int) -> list[list[Unit]]:
+    """`units` in at most `jobs` contiguous groups of nearly equal size.
+
+    Contiguous in the seed-by-seed order: the strategies of one seed mostly land in one
+    worker, which trains their shared rounds once and reuses the model for the others.
+    """
+    n = min(jobs, len(units))
+    size, extra = divmod(len(units), n)
+    groups, start = [], 0
+    for i in range(n):
+        end = start + size + (1 if i < extra else 0)
+        groups.append(units[start:end])
+        start = end
+    return groups
+
+
+def _label(unit: Unit, config: ExperimentConfig) -> str:
+    """A campaign as the worker lines name it: its strategy, and its seed when there are several."""
+    return unit.strategy if len(config.seed_list) == 1 else f"{unit.strategy} (seed {unit.seed})"
+
+
+def _workers(config: ExperimentConfig, url: str, units: list[Unit], jobs: int, *, log: Log) -> None:
+    """Drive `units` in `jobs` worker processes (`python -m pipelines.experiment CONFIG`)."""
+    groups = deal(units, jobs)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # cores are shared out by processes, not threads
     procs = []
     for group in groups:
-        worker = {**asdict(config), "library": str(config.library), "db": url, "strategies": group}
-        log(f"worker {len(procs) + 1} of {len(groups)}: {', '.join(group)}")
+        worker = {**asdict(config), "library": str(config.library), "db": url,
+                  "units": [[u.strategy, u.seed] for u in group]}
+        log(f"worker {len(procs) + 1} of {len(groups)}: {', '.join(_label(u, config) for u in group)}")
         procs.append((group, subprocess.Popen([sys.executable, "-m", "pipelines.experiment", json.dumps(worker)],
                                               env=env)))
     failed = [(group, proc.wait()) for group, proc in procs]
     failed = [(group, rc) for group, rc in failed if rc != 0]
     if failed:
-        raise UmatError("experiment workers failed: " + "; ".join(f"{', '.join(g)} (exit {rc})" for g, rc in failed)
+        raise UmatError("experiment workers failed: "
+                        + "; ".join(f"{', '.join(_label(u, config) for u in g)} (exit {rc})" for g, rc in failed)
                         + "; run the same command again to carry on")
 
 
-# --- the comparison ----------------------------------------------------------------------------
-
-def _series(cat: Catalog, names: list[str]) -> tuple[dict[str, dict], dict[str, list[dict]]]:
-    """(campaign facts by strategy, evaluated rounds by strategy in budget order)."""
-    facts, series = {}, {}
-    with cat.session() as s:
-        for name in names:
-            camp = s.scalar(select(Campaign).where(Campaign.name == name))
-            if camp is None:
-                raise UmatError(f"{cat.url}: no campaign {name!r} for this experiment")
-            rounds = list(s.scalars(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index)))
-            cold = next((r for r in rounds if r.strategy == COLD_START), None)
-            cold_picks = [] if cold is None else list(s.scalars(
-                select(Material.code).join(Selection, Selection.material_id == Material.id)
-                .where(Selection.round_id == cold.id).order_by(Material.code)))
-            pts = [{"round": r.index, "budget": r.budget, "n_train": r.metrics.get("n_train"),
-                    "train_set": _train_set(cat, camp.name, r.index),
-                    "test": dict(r.metrics.get("test") or {}), "timings": dict(r.timings or {}),
-                    "per_material": {row["code"]: {k: row.get(k) for k in PAIRED}
-                                     for row in r.metrics.get("per_material") or []},
-                    "report": f"../{camp.name}/round-{r.index}/report.html"}
-                   for r in rounds if r.metrics]
-            facts[camp.strategy] = {"campaign": camp.name, "budgets": list(camp.budgets), "preset": camp.preset,
-                                    "steps": camp.steps, "seed": camp.seed, "rounds": len(rounds),
-                                    "state": rounds[-1].state if rounds else "new",
-                                    "last_budget": pts[-1]["budget"] if pts else None,
-                                    "cold_start": cold_picks,
-                                    "train_s": sum(p["timings"].get("train_s", 0.0) for p in pts),
-                                    "score_s": sum(p["timings"].get("score_s", 0.0) for p in pts)}
-            series[camp.strategy] = pts
-    return facts, series
-
-
-def _train_set(cat: Catalog, campaign: str, index: int) -> str | None:
-    """A short fingerprint of the codes a round trained on (rounds freeze them in data/train.json)."""
-    try:
-        codes = json.loads((round_dir(cat, campaign, index) / "data" / "train.json").read_text())["codes"]
-    except (OSError, ValueError, KeyError):
-        return None
-    return hashlib.sha256("\n".join(sorted(codes)).encode()).hexdigest()[:16]
-
-
-def paired_ci(mine: dict | None, theirs: dict | None, metric: str) -> dict[str, Any]:
-    """The 95% bootstrap interval of the mean per-material difference (mine − theirs) of `metric`
-    over the test materials both were evaluated on, resampling materials (seeded), and whether
-    it excludes 0 ("clear"): is the difference larger than which test materials happen to be
-    in the split would make it?  {} where there are no per-material values."""
-    codes = sorted(set(mine or {}) & set(theirs or {}))
-    d = np.array([mine[c][metric] - theirs[c][metric] for c in codes
-                  if mine[c].get(metric) is not None and theirs[c].get(metric) is not None], dtype=np.float64)
-    d = d[np.isfinite(d)]
-    if len(d) < 2:
-        return {}
-    rng = np.random.default_rng(0)
-    means = d[rng.integers(0, len(d), (BOOTSTRAP, len(d)))].mean(axis=1)
-    lo, hi = (float(v) for v in np.percentile(means, [2.5, 97.5]))
-    return {"diff": float(d.mean()), "ci": [lo, hi], "clear": bool(lo > 0 or hi < 0), "n": len(d)}
-
-
-def beats(series: dict[str, list[dict]], *, method: str = METHOD, baseline: str = BASELINE) -> dict[str, Any] | None:
-    """At each budget both reached, whether `method` is better than `baseline` on each judged metric.
-
-    A budget where both trained on the very same materials (the first: the shared cold start)
-    is shown but not judged; `every_budget` and `budgets` cover the others.  Cells of the
-    PAIRED metrics carry `paired_ci`: whether the difference is clear of test-split noise.
-    """
-    if method not in series or baseline not in series:
-        return None
-    a = {p["budget"]: p for p in series[method]}
-    b = {p["budget"]: p for p in series[baseline]}
-    rows = []
-    for budget in sorted(set(a) & set(b)):
-        same = a[budget].get("train_set") is not None and a[budget].get("train_set") == b[budget].get("train_set")
-        cells = {}
-        for m in JUDGED:
-            x, y = a[budget]["test"].get(m), b[budget]["test"].get(m)
-            if x is None or y is None:
-                continue
-            lower = plots.METRICS[m][1]
-            cells[m] = {"method": x, "baseline": y, "better": (x < y) if lower else (x > y),
-                        **paired_ci(a[budget].get("per_material"), b[budget].get("per_material"), m)}
-        rows.append({"budget": budget, "same_training_set": same, "cells": cells})
-    judged = [r for r in rows if not r["same_training_set"]]
-    every = {m: all(r["cells"][m]["better"] for r in judged if m in r["cells"])
-             for m in JUDGED if any(m in r["cells"] for r in judged)}
-    return {"method": method, "baseline": baseline, "rows": rows, "every_budget": every,
-            "budgets": [r["budget"] for r in judged],
-            "same_training_set": [r["budget"] for r in rows if r["same_training_set"]]}
-
-
-def experiment_data(cat: Catalog, name: str, campaigns: list[str]) -> dict[str, Any]:
-    facts, series = _series(cat, campaigns)
-    with cat.session() as s:
-        n_pool = len(list(s.scalars(select(Material.id).where(Material.split == "pool"))))
-        n_test = len(list(s.scalars(select(Material.id).where(Material.split == "test"))))
-    colds = [tuple(f["cold_start"]) for f in facts.values() if f["cold_start"]]
-    budgets = sorted({p["budget"] for pts in series.values() for p in pts})
-    table = [{"budget": b, "values": {st: next((p["test"] for p in pts if p["budget"] == b), None)
-                                      for st, pts in series.items()}} for b in budgets]
-    result = beats(series)
-    data = {"experiment": name, "catalog": cat.url, "pool": n_pool, "test": n_test, "strategies": facts,
-            "series": series, "table": table, "beats_random": result,
-            "diverse_vs_topk": beats(series, method="sigma_brdf_diverse", baseline=METHOD),
-            "same_cold_start": len(set(colds)) <= 1 if colds else None,
-            "finished": all(f["state"] == "done" and f["last_budget"] == max(f["budgets"]) for f in facts.values())}
-    data["summary"] = _summary(data)
-    return data
-
-
-def _summary(d: dict) -> str:
-    done = "finished" if d["finished"] else "in progress (partial results)"
-    head = (f"Experiment {d['experiment']}: {len(d['strategies'])} strategies on {d['pool']} pool materials, "
-            f"judged on {d['test']} test materials; {done}.")
-    b = d["beats_random"]
-    if b is None or not b["rows"]:
-        return head + " σ_BRDF against random: not comparable (both strategies need an evaluated round)."
-    wins = sum(r["cells"]["l_brdf"]["better"] for r in b["rows"] if "l_brdf" in r["cells"] and not r["same_training_set"])
-    same = (f"; not judged at {', '.join(fmt(x) + '%' for x in b['same_training_set'])}, where both trained on "
-            f"the very same materials (the shared cold start, or the whole pool)") if b["same_training_set"] else ""
-    if not b["budgets"]:
-        return head + " σ_BRDF against random: no budget yet where their training sets differ" + same + "."
-    every = [m for m, ok in b["every_budget"].items() if ok]
-    return (head + f" σ_BRDF has a lower L_BRDF than random at {wins} of {len(b['budgets'])} judged budgets"
-            f" ({', '.join(fmt(x) + '%' for x in b['budgets'])}) and beats it at every judged budget on "
-            + (", ".join(plots.METRICS[m][0] for m in every) if every else "no metric") + same + ".")
-
-
-def write_experiment_report(cat: Catalog, name: str, campaigns: list[str]) -> Path:
-    """experiment_report.html + .json in runs_dir(cat)/experiment-<name>/; returns the HTML's path."""
-    return _write_report(cat, name, campaigns)[0]
-
-
-def _write_report(cat: Catalog, name: str, campaigns: list[str]) -> tuple[Path, dict[str, Any]]:
-    data = experiment_data(cat, name, campaigns)
-    folder = runs_dir(cat) / f"experiment-{name}"
-    figure = plots.budget_curves(data["series"], highlight=METHOD if METHOD in data["series"] else None) \
-        if any(data["series"].values()) else None
-    html = render("experiment_report.html", d=data, figure=figure, metric_labels=plots.METRICS, judged=JUDGED)
-    write_atomic(folder / "experiment_report.json", dump_json(data))
-    write_atomic(folder / "experiment_report.html", html.encode())
-    return folder / "experiment_report.html", data
-
-
 def _worker(argv: list[str]) -> int:
-    """A worker of `run_experiment(jobs=N)`: drive the given strategies, write no report."""
+    """A worker of `run_experiment(jobs=N)`: drive the given campaigns, write no report."""
     from rich.console import Console
 
     console = Console(stderr=True)
