@@ -1,16 +1,22 @@
-"""Training-step time per preset: one G+D step (full L_G and L_D) on a batch of 8 random 128² patches.
+"""Training-step cost of the round recipe: an L1-only step against the sharpening phase's steps.
 
-    .venv/bin/python bench/bench_train_step.py [--presets tiny small paper] [--steps 3] [--threads N]
+    .venv/bin/python bench/bench_train_step.py [--presets tiny small] [--steps 4] [--batch 16]
+        [--patch 64] [--d-every 2] [--threads N]
 
-Prints, per preset, the generator's size and the mean / min seconds of `umat_al.train.train_step`
-after one warm-up step, in the layout training uses (`train.MEMORY_FORMAT`, channels-last) and
-in plain contiguous layout, alternating, with the ratio of the two, all measured in this run.
-Inputs are random patches with unit normals: a step's time does not depend on the pixels.
+Per preset, in the layout training uses (`train.MEMORY_FORMAT`), alternating so that load that
+comes and goes hits every variant, the mean seconds of `umat_al.train.train_step` for
+- L1: the per-map L1 terms only (the recipe's warm-up, `l1_warmup`);
+- sharpen: every loss, the discriminator stepped on one step in `--d-every` (the recipe's
+  last phase; the mean over a whole cycle of d-every steps);
+- full: every loss and a D step on every step (the paper's step);
+and the ratios sharpen / L1 (goal ≤ 1.5) and full / L1, all measured in this run.  Inputs are
+random patches with unit normals: a step's time does not depend on the pixels.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import torch
@@ -26,27 +32,34 @@ def batch(b: int, side: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]
     n = torch.randn(b, 3, side, side, generator=g)
     n[:, 2] = n[:, 2].abs() + 0.5
     y = torch.cat([n / n.norm(dim=1, keepdim=True), torch.rand(b, 2, side, side, generator=g)], dim=1)
-    return x, y
+    return x.contiguous(memory_format=MEMORY_FORMAT), y.contiguous(memory_format=MEMORY_FORMAT)
 
 
-def step_seconds(preset: str, *, b: int, side: int, steps: int, memory_format: torch.memory_format,
-                 ) -> tuple[str, list[float]]:
+def cycle_seconds(preset: str, *, b: int, side: int, cycles: int, d_every: int | None) -> tuple[str, list[float]]:
+    """Seconds per step, averaged over cycles of `d_every` steps (D on the first); None: L1 only."""
     torch.manual_seed(0)
-    G = build_generator(preset).train().to(memory_format=memory_format)
-    D = build_discriminator(preset).train().to(memory_format=memory_format)
-    opt_g = torch.optim.AdamW(G.parameters(), lr=2e-4, betas=(0.5, 0.999))
-    opt_d = torch.optim.AdamW(D.parameters(), lr=2e-4, betas=(0.5, 0.999))
-    losses, rng = LossConfig(), torch.Generator().manual_seed(0)
-    x, y = (t.contiguous(memory_format=memory_format) for t in batch(b, side))
+    G = build_generator(preset).train().to(memory_format=MEMORY_FORMAT)
+    D = build_discriminator(preset).train().to(memory_format=MEMORY_FORMAT)
+    opt_g = torch.optim.AdamW(G.parameters(), lr=2e-4)
+    opt_d = torch.optim.AdamW(D.parameters(), lr=2e-4)
+    full = LossConfig()
+    l1 = dataclasses.replace(full, adv=0.0, style=0.0, freq=0.0)
+    rng = torch.Generator().manual_seed(0)
+    x, y = batch(b, side)
+    period = d_every or 1
     fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.utils.deterministic.fill_uninitialized_memory = False  # as train() runs
     times = []
     try:
-        for i in range(steps + 1):
+        for c in range(cycles + 1):
             t0 = time.perf_counter()
-            train_step(G, D, opt_g, opt_d, x, y, losses=losses, generator=rng)
-            if i:  # the first step is a warm-up
-                times.append(time.perf_counter() - t0)
+            for i in range(period):
+                with_d = d_every is not None and i == 0
+                train_step(G, D if with_d else None, opt_g, opt_d if with_d else None, x, y,
+                           losses=full if with_d else (l1 if d_every is None else dataclasses.replace(full, adv=0.0)),
+                           generator=rng)
+            if c:  # the first cycle is a warm-up
+                times.append((time.perf_counter() - t0) / period)
     finally:
         torch.utils.deterministic.fill_uninitialized_memory = fill
     return describe(G), times
@@ -54,28 +67,31 @@ def step_seconds(preset: str, *, b: int, side: int, steps: int, memory_format: t
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--presets", nargs="+", default=["tiny", "small", "paper"])
-    ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--patch", type=int, default=128)
+    ap.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    ap.add_argument("--steps", type=int, default=4, help="timed cycles per variant and pass (after 1 warm-up)")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--patch", type=int, default=64)
+    ap.add_argument("--d-every", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"train step (G+D, full losses), batch {args.batch} of {args.patch}² patches, "
-          f"{torch.get_num_threads()} torch threads, {args.steps} timed steps after 1 warm-up")
+    print(f"train step, batch {args.batch} of {args.patch}² patches, {torch.get_num_threads()} torch threads, "
+          f"D every {args.d_every} steps in the sharpening phase")
+    variants = {"L1": None, "sharpen": args.d_every, "full": 1}
     for preset in args.presets:
-        runs: dict[str, list[float]] = {"train layout": [], "contiguous": []}
-        for _ in range(2):  # alternate, so load that comes and goes hits both
-            for name, fmt in (("train layout", MEMORY_FORMAT), ("contiguous", torch.contiguous_format)):
-                size, times = step_seconds(preset, b=args.batch, side=args.patch, steps=args.steps,
-                                           memory_format=fmt)
+        runs: dict[str, list[float]] = {k: [] for k in variants}
+        size = ""
+        for _ in range(2):
+            for name, d_every in variants.items():
+                size, times = cycle_seconds(preset, b=args.batch, side=args.patch, cycles=args.steps, d_every=d_every)
                 runs[name] += times
         mean = {k: sum(v) / len(v) for k, v in runs.items()}
-        for name, times in runs.items():
-            print(f"{preset:>6} {name:>12}: mean {mean[name]:7.3f} s/step, min {min(times):7.3f} s  ({size})",
+        for name in variants:
+            print(f"{preset:>6} {name:>8}: mean {mean[name]:7.3f} s/step, min {min(runs[name]):7.3f} s  ({size})",
                   flush=True)
-        print(f"{preset:>6}: contiguous / train layout = {mean['contiguous'] / mean['train layout']:.2f}x", flush=True)
+        print(f"{preset:>6}: sharpen / L1 = {mean['sharpen'] / mean['L1']:.2f}x, full / L1 = "
+              f"{mean['full'] / mean['L1']:.2f}x", flush=True)
 
 
 if __name__ == "__main__":

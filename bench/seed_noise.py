@@ -24,9 +24,10 @@ from sqlalchemy import select
 from catalog.db import open_catalog
 from catalog.models import Campaign, Material
 from pipelines.evaluation import test_metrics
-from pipelines.jobs import setting, test_split, training_config
+from pipelines.jobs import round_training, setting, test_split
 from pipelines.workspace import link_measurement, link_scan, round_dir
 from umat_al import checkpoint
+from umat_al.data import Pair
 from umat_al.train import train
 
 
@@ -48,10 +49,11 @@ def main() -> None:
             raise SystemExit(f"{args.db}: no campaign {args.campaign!r}")
         frozen = round_dir(cat, camp.name, args.round) / "data" / "train.json"
         codes = json.loads(frozen.read_text())["codes"]  # the round's training set, as it trained
-        pairs = [(link_scan(cat, m.scans[0], m.code, folder), link_measurement(cat, m.measurements[0], m.code, folder))
+        pairs = [Pair(m.code, m.family.name, link_scan(cat, m.scans[0], m.code, folder),
+                      link_measurement(cat, m.measurements[0], m.code, folder))
                  for m in s.scalars(select(Material).where(Material.code.in_(codes)).order_by(Material.code))]
         _, test = test_split(cat, s, folder)
-        configs = {seed: training_config(camp, seed=seed) for seed in args.seeds}
+        runs = {seed: round_training(camp, pairs, seed=seed) for seed in args.seeds}
         samples, tile, overlap, pixels = (setting(camp, k) for k in ("samples", "tile", "overlap", "score_pixels"))
         preset, steps, camp_seed = camp.preset, camp.steps, camp.seed
     print(f"{args.campaign} round {args.round}: {len(pairs)} training materials, {len(test)} test materials, "
@@ -60,7 +62,8 @@ def main() -> None:
     for seed in args.seeds:
         run = args.out / f"{args.campaign}-r{args.round}-seed{seed}"
         t0 = time.perf_counter()
-        train(pairs, run, configs[seed], resume=True, progress=False)
+        fit, val, config = runs[seed]
+        train(fit, run, config, val_pairs=val, resume=True, progress=False)
         metrics = test_metrics(checkpoint.load_generator(run), test, [], samples=samples, tile=tile, overlap=overlap,
                                seed=camp_seed, pixels=pixels)["test"]
         rows.append(metrics)

@@ -27,7 +27,9 @@ from umat_al.errors import UmatError
 from umat_al.strategies import get_strategy
 
 DEFAULT_BUDGETS = (10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
-DEFAULT_PRESET = "small"
+#: tiny: on a CPU it learns more per minute than small (issue 8's measurements, docs/learning.md).
+DEFAULT_PRESET = "tiny"
+#: The most steps a round trains; its budget is `epochs` over its materials (pipelines.jobs.DEFAULTS).
 DEFAULT_STEPS = 2000
 LABEL_MODES = ("catalog", "campaign")
 
@@ -89,6 +91,9 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
         raise UmatError(f"--steps {steps}: training needs at least 1 step")
     if labels not in LABEL_MODES:
         raise UmatError(f"labels {labels!r}: expected one of {', '.join(LABEL_MODES)}")
+    from pipelines.jobs import check_settings
+
+    check_settings(settings or {})
     with cat.transaction(actor=actor) as tx:
         if tx.session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:
             raise CatalogConflict(f"a campaign named {name!r} already exists; pick another name "

@@ -2,7 +2,7 @@
 active-learning rounds with the simulated gonioreflectometer, ending with the round report.
 
 Runs the same `umat-al` commands a curator would type, printing each one first.
-`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20] [--steps 150]`
+`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20] [--steps 1500]`
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=280)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--budgets", default="10,20")
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--steps", type=int, default=1500, help="most training steps a round may take (default 1500)")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--fresh", action="store_true", help="delete the demo folder first")
     a = ap.parse_args(argv)
@@ -57,10 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     sh("import", "measurements", "--manifest", str(test_manifest), "--instrument", "simulated", "--db", db)
     sh("status", "--db", db)
 
-    # small patches and batches keep the tiny model's rounds to a minute or so on two cores
+    # the rounds' own recipe (pipelines.jobs.ROUND_TRAIN), each round from the last one's weights
     sh("campaign", "create", "demo", "--strategy", "sigma_brdf", "--budgets", a.budgets, "--preset", a.preset,
-       "--steps", str(a.steps), "--seed", "0", "--set", "train.batch=4", "--set", "train.patch=64",
-       "--set", "samples=12", "--db", db, check=False)
+       "--steps", str(a.steps), "--seed", "0", "--warm-start", "--set", "samples=12", "--db", db, check=False)
     for _ in range(2 * len(a.budgets.split(",")) + 2):
         sh("round", "run", "--campaign", "demo", "--db", db)
         state = subprocess.run([str(Path(sys.executable).with_name("umat-al")), "round", "status", "--campaign",

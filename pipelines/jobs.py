@@ -22,6 +22,7 @@ What a trained model is measured with (σ of a scan, the test metrics, the embed
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -42,9 +43,26 @@ from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_byt
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
 from umat_al.strategies import Candidate, Pick, get_strategy, stratified_random
 
-#: Settings a campaign may override (Campaign.settings), with their defaults.
+#: Settings a campaign may override (Campaign.settings), with their defaults.  A round's training
+#: budget: `epochs` passes over the materials it fits on (0: exactly `Campaign.steps` steps), at
+#: least `min_steps` and at most `Campaign.steps`; `val_fraction` of the measured pool materials
+#: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model.
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
-                            "map_side": 128, "train": {}}
+                            "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 2,
+                            "train": {}}
+#: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
+#: a model that learns within a round on a CPU.  The per-map L1 terms with AdamW at 2e-3 on a
+#: cosine schedule, batches of 16 crops of 64², the checkpoint with the lowest validation L1 kept.
+#: Augmentation keeps the scanner's lamp where it is (light from +Y): crops and left-right mirrors.
+#: The paper's adversarial, style and frequency terms are there to sharpen (train.l1_warmup=0.8
+#: adds them over the last fifth, the D on every d_every-th step); in a round's budget they made
+#: the maps worse (docs/learning.md), so they are off.
+ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
+                               "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 2,
+                               "select_best": True, "cutmix_warmup": 100,
+                               "augment_config": {"scale": (1.0, 1.0), "rot90": False, "vflip": 0.0, "hue": 0.0,
+                                                  "saturation": 0.0, "value": 0.0, "noise": 0.0, "blur_prob": 0.0,
+                                                  "erase_prob": 0.0}}
 
 
 class NothingToTrain(UmatError):
@@ -69,20 +87,96 @@ class Step:
         return setting(camp, key)
 
 
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items (JSON values where they parse) as Campaign.settings; train.KEY nests."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq:
+            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        if key.startswith("train."):
+            out.setdefault("train", {})[key.removeprefix("train.")] = value
+        elif key in DEFAULTS and key != "train":
+            out[key] = value
+        else:
+            raise UmatError(f"--set {key}: unknown setting; known: "
+                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
+    return out
+
+
 def setting(camp: Campaign, key: str) -> Any:
     """A campaign's setting `key`, or its default."""
     return (camp.settings or {}).get(key, DEFAULTS[key])
 
 
-def training_config(camp: Campaign, *, seed: int | None = None):
-    """The TrainConfig of the campaign's rounds (another `seed` retrains one for the noise check)."""
+def round_steps(camp: Campaign, n_fit: int, batch: int) -> int:
+    """A round's training steps: `epochs` passes over its `n_fit` materials, within
+    [`min_steps`, Campaign.steps]; exactly Campaign.steps where `epochs` is 0."""
+    epochs = setting(camp, "epochs")
+    if not epochs:
+        return camp.steps
+    return max(1, min(camp.steps, max(setting(camp, "min_steps"), math.ceil(epochs * n_fit / batch))))
+
+
+def training_config(camp: Campaign, *, n_fit: int, seed: int | None = None):
+    """The TrainConfig of a round fitting `n_fit` materials (another `seed` retrains one for the
+    noise check)."""
     from umat_al.train import TrainConfig
 
+    options = {**ROUND_TRAIN, **setting(camp, "train")}
+    if not setting(camp, "val_fraction"):
+        options["select_best"] = False
     try:
-        return TrainConfig(**{"preset": camp.preset, "steps": camp.steps, "seed": camp.seed if seed is None else seed,
-                              "ckpt_every": min(500, camp.steps), **setting(camp, "train")})
+        steps = round_steps(camp, n_fit, int(options.get("batch", TrainConfig.batch)))
+        return TrainConfig(**{"preset": camp.preset, "steps": steps, "seed": camp.seed if seed is None else seed,
+                              "ckpt_every": min(500, steps), "val_every": max(1, steps // 10), **options})
     except TypeError as e:
         raise UmatError(f"campaign {camp.name}: bad training setting ({e})") from None
+
+
+def validation_split(camp: Campaign, pairs: list) -> tuple[list, list]:
+    """(fit, val) of a round's measured materials: the campaign's validation carve-out."""
+    from umat_al.data import validation_split as carve
+
+    fraction = setting(camp, "val_fraction")
+    if not fraction:
+        return pairs, []
+    count = max(int(setting(camp, "val_min")), round(fraction * len(pairs)))
+    try:
+        return carve(pairs, count, seed=camp.seed)
+    except UmatError as e:
+        raise UmatError(f"campaign {camp.name}: {e}") from None
+
+
+def check_settings(settings: dict[str, Any]) -> None:
+    """Refuse campaign settings that cannot work, before anything is trained (UmatError)."""
+    from umat_al.train import TrainConfig
+
+    merged = {**DEFAULTS, **settings}
+    rules = {"epochs": (merged["epochs"], 0, None, "passes over a round's materials (0: Campaign.steps)"),
+             "min_steps": (merged["min_steps"], 1, None, "the fewest steps a round trains"),
+             "val_fraction": (merged["val_fraction"], 0, 0.5, "the share of the measured pool held out"),
+             "val_min": (merged["val_min"], 0, None, "the fewest validation materials")}
+    for key, (value, low, high, what) in rules.items():
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or value < low \
+                or (high is not None and value > high):
+            span = f"{low}..{high}" if high is not None else f">= {low}"
+            raise UmatError(f"setting {key}={value!r}: {what}, expected a number {span}")
+    try:
+        TrainConfig(**{**ROUND_TRAIN, **merged["train"]})
+    except TypeError as e:
+        raise UmatError(f"setting train: {e}") from None
+
+
+def round_training(camp: Campaign, pairs: list, *, seed: int | None = None):
+    """(fit, val, TrainConfig) of a round measuring `pairs` (umat_al.data.Pair): what `train` runs,
+    and what a bench retrains the same way."""
+    fit, val = validation_split(camp, pairs)
+    return fit, val, training_config(camp, n_fit=len(fit), seed=seed)
 
 
 def test_split(cat: Catalog, s, folder: Path) -> tuple[set[int], list[tuple[str, str, Path, Path]]]:
@@ -120,8 +214,10 @@ def _timings(rnd: Round, **values: float) -> dict[str, float]:
 
 # --- training ----------------------------------------------------------------------------------
 
-def _train_set(step: Step, camp: Campaign, folder: Path) -> list[tuple[Path, Path]]:
-    """The (scan, maps) links of the round's training set, fixed at the round's first try."""
+def _train_set(step: Step, camp: Campaign, folder: Path) -> list:
+    """The round's measured materials (umat_al.data.Pair of links), fixed at the round's first try."""
+    from umat_al.data import Pair
+
     frozen = folder / "train.json"
     with step.cat.session() as s:
         if frozen.is_file():
@@ -139,8 +235,8 @@ def _train_set(step: Step, camp: Campaign, folder: Path) -> list[tuple[Path, Pat
                     f"(0 of {p.size} labelled); import measurements (`umat-al import measurements`) "
                     f"or measure the requested ones (`umat-al next`)")
         rows = _rows(s, ids)
-    pairs = [(link_scan(step.cat, sc, m.code, folder), link_measurement(step.cat, me, m.code, folder))
-             for m, _, sc, me in rows]
+    pairs = [Pair(m.code, fam, link_scan(step.cat, sc, m.code, folder), link_measurement(step.cat, me, m.code, folder))
+             for m, fam, sc, me in rows]
     if not frozen.is_file():
         from umat_al.checkpoint import write_json_atomic
         write_json_atomic(frozen, {"codes": [m.code for m, *_ in rows]})
@@ -173,27 +269,25 @@ def train(step: Step) -> str:
     camp, rnd = _load(step)
     folder, run = round_dir(step.cat, camp.name, rnd.index) / "data", model_dir(step.cat, camp.name, rnd.index)
     pairs = _train_set(step, camp, folder)
-    config = training_config(camp)
+    fit, val, config = round_training(camp, pairs)
     t0 = time.perf_counter()
     prev = _previous_checkpoint(step, camp) if camp.warm_start else None
-    init = checkpoint.require(prev.path) if prev is not None else None
-    start = init.step if init else 0
-    if init is not None and not run.exists():
-        step.log(f"round {rnd.index}: warm start from {prev.path} (step {start})")
-    total = start + config.steps
+    if prev is not None and not run.exists():
+        step.log(f"round {rnd.index}: warm start from the weights of {prev.path}")
     for attempt in (1, 2):
         try:
             ckpt = checkpoint.find(run) if run.exists() else None
-            done = ckpt.step if ckpt else start
-            if done > start:
-                step.log(f"round {rnd.index}: resuming training from step {done} of {total}")
+            done = ckpt.step if ckpt else 0
+            if done:
+                step.log(f"round {rnd.index}: resuming training from step {done} of {config.steps}")
             while True:
-                target = min(total, done + config.ckpt_every)
-                result = run_training(pairs, run, replace(config, steps=target), resume=True,
-                                      progress=step.progress, init_from=init.path if init else None)
+                result = run_training(fit, run, config, val_pairs=val, resume=True, progress=step.progress,
+                                      init_weights=prev.path if prev else None, until=done + config.ckpt_every,
+                                      split={"validation": "jobs.validation_split", "fraction":
+                                             setting(camp, "val_fraction"), "min": setting(camp, "val_min")})
                 done = result.step
                 step.lease.renew()  # LeaseLost here if another process took the campaign over
-                if done >= total:
+                if result.finished:
                     break
                 pause("train")
             break
@@ -208,14 +302,18 @@ def train(step: Step) -> str:
         r = tx.session.get(Round, rnd.id)
         ck = Checkpoint(campaign_id=camp.id, round_id=r.id, path=str(run.resolve()),
                         sha256=ident["generator_sha256"], preset=camp.preset, step=ident["step"],
-                        config={"train": config.as_dict(), "n_train": len(pairs), "warm_start": camp.warm_start,
+                        config={"train": config.as_dict(), "n_train": len(pairs), "n_fit": len(fit),
+                                "validation": [p.code for p in val], "best": result.best,
+                                "stopped_early": result.stopped, "steps_done": result.step,
+                                "warm_start": camp.warm_start, "init_weights": prev.path if prev else None,
                                 "checkpoint": ident["checkpoint"]})
         tx.session.add(ck)
         tx.session.flush()
         r.checkpoint_id = ck.id
         r.timings = _timings(r, train_s=time.perf_counter() - t0)
         tx.event("round.trained", f"{camp.name}/{r.index}", checkpoint=ck.path, step=ck.step, n_train=len(pairs))
-    return f"round {rnd.index}: trained on {len(pairs)} materials to step {ident['step']}"
+    chosen = f", best on {len(val)} validation materials at step {ident['step']}" if val else ""
+    return f"round {rnd.index}: trained on {len(fit)} materials for {result.step} of {config.steps} steps{chosen}"
 
 
 def load_model(step: Step, rnd: Round):
@@ -250,7 +348,11 @@ def retrain(step: Step, rnd: Round, error: BadCheckpoint) -> str:
 # --- evaluation --------------------------------------------------------------------------------
 
 def evaluate(step: Step) -> str:
-    """Round.metrics on the test split (+ embedding map, training curve); state -> scoring."""
+    """Round.metrics on the test split beside the trivial predictor's (the training set's mean
+    roughness and specular), + embedding map, training curve; state -> scoring.  The message ends
+    in a `warning:` line when the model does not beat the trivial predictor."""
+    from pipelines.evaluation import headline, pool_means, trivial_warning
+
     camp, rnd = _load(step)
     try:
         model = load_model(step, rnd)
@@ -258,31 +360,37 @@ def evaluate(step: Step) -> str:
         return retrain(step, rnd, e)
     t0 = time.perf_counter()
     folder = round_dir(step.cat, camp.name, rnd.index) / "data"
+    codes = json.loads((folder / "train.json").read_text())["codes"]
     with step.cat.session() as s:
         p = pool(s, camp)
         test_ids, test = test_split(step.cat, s, folder)
         everyone = [(m.code, fam, m.split, link_scan(step.cat, sc, m.code, folder))
                     for m, fam, sc, _ in _rows(s, test_ids | set(p.family))]
+        trained = [link_measurement(step.cat, me, m.code, folder)
+                   for m, _, _, me in _rows(s, set(s.scalars(select(Material.id).where(Material.code.in_(codes)))))
+                   if me is not None]
         ck = s.get(Checkpoint, rnd.checkpoint_id)
-    n_train = len(json.loads((folder / "train.json").read_text())["codes"])
     metrics = test_metrics(model, test, everyone, samples=step.setting(camp, "samples"),
                            tile=step.setting(camp, "tile"), overlap=step.setting(camp, "overlap"), seed=camp.seed,
-                           pixels=step.setting(camp, "score_pixels"))  # σ_BRDF scalar for ρ(σ, L_BRDF)
-    metrics = {"n_train": n_train, "budget": rnd.budget, **metrics,
-               "train_curve": train_curve(Path(ck.path)),
-               "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
-                         "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}}
+                           pixels=step.setting(camp, "score_pixels"),  # σ_BRDF scalar for ρ(σ, L_BRDF)
+                           trivial=pool_means(trained))
+    metrics = finite({"n_train": len(codes), "budget": rnd.budget, **metrics,
+                      "train_curve": train_curve(Path(ck.path)),
+                      "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
+                                "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}})
     with step.cat.transaction(actor=step.actor) as tx:
         step.lease.fence(tx.session)
         r = tx.session.get(Round, rnd.id)
-        r.metrics = finite(metrics)
+        r.metrics = metrics
         r.timings = _timings(r, evaluate_s=time.perf_counter() - t0)
         r.state = "scoring"
         tx.event("round.state", f"{camp.name}/{r.index}", state="scoring",
-                 l_brdf=metrics["test"].get("l_brdf"), n_test=len(test))
-    lb = metrics["test"].get("l_brdf")
-    return (f"round {rnd.index}: evaluated on {len(test)} test materials"
-            + (f" (L_BRDF {lb:.4g})" if isinstance(lb, float) else ""))
+                 l_brdf=metrics["test"].get("l_brdf"), skill_l_brdf=metrics["test"].get("skill_l_brdf"),
+                 n_test=len(test))
+    said = headline(metrics["test"])
+    warning = trivial_warning(metrics["test"], who=f"round {rnd.index}'s model")
+    return (f"round {rnd.index}: evaluated on {len(test)} test materials" + (f": {said}" if said else "")
+            + (f"\n{warning}" if warning else ""))
 
 
 # --- scoring -----------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from catalog.models import (Campaign, Checkpoint, Event, Family, Material, Measu
 from pipelines.campaigns import create_campaign
 from pipelines.importing import import_measurements, import_scans
 from umat_al.cli import app
+from umat_al.errors import UmatError
 
 runner = CliRunner()
 #: Small and fast: tiny model, 4 MC samples, 32 px patches, L1-only training (the GAN is
@@ -219,7 +220,9 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
                                       "artifact_rate", "pearson_sigma_lbrdf"}
             assert m["test"]["l_brdf"] > 0 and 0 <= m["test"]["artifact_rate"] <= 1
             assert len(m["embedding"]["points"]) == 28 and m["train_curve"]
-            assert m["model"]["steps"] == 10 and m["model"]["sha256"] == r.checkpoint.sha256
+            assert r.checkpoint.config["steps_done"] == 10 and m["model"]["sha256"] == r.checkpoint.sha256
+            assert m["model"]["steps"] == r.checkpoint.config["best"]["step"]  # the model chosen on validation
+            assert not set(r.checkpoint.config["validation"]) & test  # chosen on the pool, never the test split
             assert set(r.timings) >= {"train_s", "score_s", "evaluate_s"}
         # n_train grows 6 -> 12 -> 24; round 1 scored the 18 unlabelled, round 2 the 12 left.
         assert [r.metrics["n_train"] for r in rounds[1:]] == [6, 12, 24]
@@ -242,8 +245,67 @@ def round1(tmp_path_factory, library) -> Path:
     assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
     r = cli(cat, "round", "run")  # round 1 trains, scores, selects
     assert r.exit_code == 0 and "waiting for 6" in r.output, r.output
+    (folder / "round-run.out").write_text(r.output)
     cat.close()
     return folder
+
+
+def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, library):
+    """Round.metrics["test"] holds the trivial predictor's metrics (recomputed here from the
+    library's maps of the round's training set), the skill and how well σ_BRDF tracks the error;
+    `round run` warns exactly when the skill is not positive."""
+    import numpy as np
+    import torch
+
+    from pipelines.evaluation import behind_trivial
+    from umat_al import mapio
+    from umat_al.metrics import QUALITY_KEYS, table2, trivial_maps
+
+    cat = clone(round1, tmp_path)
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        metrics, data = r1.metrics, Path(r1.checkpoint.path).parent / "data"
+    rows = manifest_rows(library)
+    maps = {c: torch.from_numpy(mapio.read_maps(library / rows[c]["maps"]).to_array()) for c in rows}
+    trained = json.loads((data / "train.json").read_text())["codes"]
+    rough, spec = (float(np.mean([maps[c][ch].mean() for c in trained])) for ch in (3, 4))
+    flat = {row["code"]: table2(maps[row["code"]], trivial_maps(maps[row["code"]], rough, spec))
+            for row in metrics["per_material"]}
+    for row in metrics["per_material"]:
+        assert row["trivial_l_brdf"] == pytest.approx(flat[row["code"]]["l_brdf"], rel=1e-4)
+        assert row["trivial_angular_deg"] == pytest.approx(flat[row["code"]]["angular_deg"], rel=1e-4)
+    test = metrics["test"]
+    for name, key in (("l_brdf", "l_brdf"), ("angular_deg", "angular_deg"), ("rough_l1", "l1_roughness"),
+                      ("spec_l1", "l1_specular")):
+        assert test[f"trivial_{name}"] == pytest.approx(np.mean([f[key] for f in flat.values()]), rel=1e-4)
+    for name in ("l_brdf", "angular_deg"):
+        assert test[f"skill_{name}"] == pytest.approx(1 - test[name] / test[f"trivial_{name}"])
+    assert set(QUALITY_KEYS) <= set(test) and test["topk_k"] == 1  # 4 test materials: max(1, round(4 / 4))
+    assert -1 <= test["spearman_sigma_lbrdf"] <= 1 and test["topk_capture"] in (0.0, 1.0)
+    assert test["ause"] >= 0 and test["ause_random"] >= 0
+    curves = metrics["sparsification"]
+    assert set(curves) == {"fraction", "sigma", "oracle"} and len(curves["sigma"]) == 20
+    assert curves["oracle"][0] == pytest.approx(test["l_brdf"])
+    said = (round1 / "round-run.out").read_text()
+    assert "round 1: evaluated on 4 test materials: L_BRDF " in said
+    warned = "warning: round 1's model does not beat the trivial predictor" in said
+    assert warned == bool(behind_trivial(test))
+
+
+@pytest.mark.parametrize("skills, named", [({"skill_l_brdf": 0.1, "skill_angular_deg": 0.2}, []),
+                                           ({"skill_l_brdf": -0.1, "skill_angular_deg": 0.2}, ["L_BRDF"]),
+                                           ({"skill_l_brdf": 0.1, "skill_angular_deg": 0.0}, ["angular error"]),
+                                           ({"skill_l_brdf": None}, []), ({}, [])])
+def test_the_warning_names_each_metric_behind_the_trivial_predictor(skills, named):
+    from pipelines.evaluation import behind_trivial, trivial_warning
+
+    assert list(behind_trivial(skills)) == named
+    warning = trivial_warning(skills, who="round 3's model")
+    if named:
+        assert warning.startswith("warning: round 3's model does not beat the trivial predictor")
+        assert all(f"{label} (skill" in warning for label in named) and "\n" not in warning
+    else:
+        assert warning is None
 
 
 def test_selection_follows_the_strategy(round1, tmp_path):
@@ -287,12 +349,57 @@ def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library):
     assert skipped not in {c for _, c, _, _ in picks}
 
 
-def test_warm_start_continues_from_the_previous_rounds_weights(tmp_path, library):
+def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library):
     cat = make_lab(tmp_path, library, budgets=(25, 100), steps=5, warm_start=True)
     drive(cat, library)
     with cat.session() as s:
         r1, r2 = (s.scalar(select(Round).where(Round.index == i)) for i in (1, 2))
-        assert (r1.checkpoint.step, r2.checkpoint.step) == (5, 10)  # 5 more steps on round 1's weights
+        assert r2.checkpoint.config["steps_done"] == 5  # its own schedule, from round 1's weights
+        assert r2.checkpoint.config["init_weights"] == r1.checkpoint.path
+        started = json.loads(Path(r2.checkpoint.path, "config.json").read_text())["data"]["init_weights"]
+        assert started["generator_sha256"] == r1.checkpoint.sha256  # the model round 1 was scored with
         assert r2.checkpoint.config["warm_start"] is True and r2.metrics["n_train"] == 24
         assert r1.checkpoint.path != r2.checkpoint.path
     assert Path(r1.checkpoint.path, "checkpoints").is_dir()  # round 1's run is left as it was
+
+
+# --- the round's training budget and validation carve-out -----------------------------------------
+
+def test_a_rounds_steps_grow_with_its_materials_within_floor_and_cap():
+    from pipelines.jobs import round_steps
+
+    camp = Campaign(name="c", preset="tiny", steps=1000, seed=0, settings={"epochs": 100, "min_steps": 50})
+    assert [round_steps(camp, n, 16) for n in (4, 40, 400)] == [50, 250, 1000]
+    assert round_steps(Campaign(name="c", steps=77, settings={"epochs": 0}), 400, 16) == 77  # a fixed count
+
+
+def test_a_validation_carve_out_too_large_is_refused_before_training(tmp_path, library):
+    cat = make_lab(tmp_path, library, budgets=(25, 100), settings={"val_min": 50})
+    first = cli(cat, "round", "run")  # cold start: asks for labels, trains nothing
+    assert first.exit_code == 0, first.output
+    assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
+    r = cli(cat, "round", "run")
+    assert r.exit_code != 0 and "campaign lab: a validation carve-out of 50 materials does not fit 6 measured " \
+        "ones" in r.output
+    assert not (tmp_path / "lab.runs" / "lab" / "round-1" / "model").exists()
+
+
+def test_set_parses_settings_and_refuses_unknown_ones():
+    from pipelines.jobs import parse_settings
+
+    assert parse_settings(["epochs=50", "train.l1_warmup=1.0", "train.schedule=cosine"]) == \
+        {"epochs": 50, "train": {"l1_warmup": 1.0, "schedule": "cosine"}}
+    with pytest.raises(UmatError, match="unknown setting"):
+        parse_settings(["epoch=50"])
+
+
+@pytest.mark.parametrize("settings, message", [({"epochs": -1}, "epochs=-1"), ({"val_fraction": 0.9}, "0..0.5"),
+                                               ({"min_steps": 0}, "min_steps=0"),
+                                               ({"train": {"schedule": "sometimes"}}, "schedule"),
+                                               ({"train": {"nonsense": 1}}, "nonsense")])
+def test_settings_that_cannot_work_are_refused_at_create(tmp_path, settings, message):
+    cat = init_catalog(str(tmp_path / "c.db"), tmp_path / "c.store")
+    with pytest.raises(UmatError, match=message):
+        create_campaign(cat, "c", settings=settings)
+    with cat.session() as s:
+        assert s.scalar(select(func.count()).select_from(Campaign)) == 0

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,7 +19,7 @@ from safetensors.torch import load_file
 
 from umat_al import checkpoint
 from umat_al.data import PairDataset, holdout_split, pairs_from_paths, read_library
-from umat_al.errors import BadCheckpoint, BadManifest, RunConflict
+from umat_al.errors import BadCheckpoint, BadManifest, RunConflict, UmatError
 from umat_al.train import TrainConfig, train
 
 FAST = dict(preset="tiny", batch=2, patch=32, log_every=2, ckpt_every=4, val_every=100)
@@ -243,3 +245,112 @@ def test_sigkill_mid_run_then_resume(tmp_path, library):
 def test_pairs_from_paths_needs_unique_stems(tmp_path):
     with pytest.raises(Exception, match="unique"):
         pairs_from_paths([(tmp_path / "a" / "x.tif", "m1.exr"), (tmp_path / "b" / "x.tif", "m2.exr")])
+
+
+# --- the round recipe: schedule, L1 warm-up, model selection, stopping, weights-only warm start ---
+
+def test_cosine_schedule_warms_up_then_decays_to_zero():
+    c = TrainConfig(steps=100, schedule="cosine", warmup_steps=10, **FAST)
+    factors = [c.lr_factor(s) for s in range(100)]
+    assert factors[0] == pytest.approx(0.1) and factors[9] == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.09)))
+    assert all(a >= b for a, b in zip(factors[10:], factors[11:])) and factors[-1] < 1e-3
+    assert TrainConfig(steps=100, **FAST).lr_factor(50) == 1.0  # constant: the old behaviour
+
+
+def test_the_l1_warm_up_steps_no_discriminator(tmp_path, pairs):
+    config = TrainConfig(steps=8, l1_warmup=0.5, d_every=2, log_every=1,
+                         **{k: v for k, v in FAST.items() if k != "log_every"})
+    rows = train(pairs[:4], tmp_path / "run", config, progress=False).history
+    assert [("loss_d" in r, "style" in r) for r in rows] == \
+        [(False, False)] * 4 + [(True, True), (False, True), (True, True), (False, True)]
+    config = dataclasses.replace(config, log_every=3)  # a log window over steps with and without D
+    rows = train(pairs[:4], tmp_path / "windows", config, progress=False).history
+    assert [r["step"] for r in rows] == [3, 6, 8] and "loss_d" in rows[1] and "loss_d" not in rows[0]
+
+
+def test_best_checkpoint_is_kept_and_loaded(tmp_path, pairs):
+    fit, val = pairs[:10], pairs[10:12]
+    config = TrainConfig(steps=8, select_best=True, baseline=True, **{**FAST, "val_every": 2})
+    result = train(fit, tmp_path / "run", config, val_pairs=val, progress=False)
+    scores = {v["step"]: v["l1"] for v in result.val_history}
+    best_step = min(scores, key=scores.get)
+    assert result.best == {"step": best_step, "l1": scores[best_step]}
+    model = checkpoint.load_generator(tmp_path / "run")
+    assert model.checkpoint["step"] == best_step and model.checkpoint["checkpoint"] == f"best-{best_step:07d}"
+    assert len(list((tmp_path / "run" / "checkpoints").glob("best-*"))) == 1
+    assert checkpoint.require(tmp_path / "run").step == 8  # LATEST still resumes the run
+
+
+def test_select_best_needs_validation_materials(tmp_path, pairs):
+    with pytest.raises(UmatError, match="select_best needs validation"):
+        train(pairs[:4], tmp_path / "run", TrainConfig(steps=2, select_best=True, **FAST), progress=False)
+
+
+def test_patience_stops_early_and_a_resume_stays_stopped(tmp_path, pairs, monkeypatch):
+    from umat_al import train as trainer
+
+    scores = iter([0.5, 0.4, 0.6, 0.7, 0.8, 0.9])  # better once, then worse twice: stop at step 6
+    monkeypatch.setattr(trainer, "validate", lambda model, data: {"l_brdf": next(scores)})
+    config = TrainConfig(steps=12, select_best=True, select_on="l_brdf", patience=2, baseline=True,
+                         **{**FAST, "val_every": 2})
+    result = train(pairs[:4], tmp_path / "run", config, val_pairs=pairs[4:5], progress=False)
+    assert (result.step, result.stopped, result.finished, result.best) == (8, True, True, {"step": 4, "l_brdf": 0.4})
+    again = train(pairs[:4], tmp_path / "run", config, val_pairs=pairs[4:5], resume=True, progress=False)
+    assert (again.step, again.stopped) == (8, True)
+
+
+def test_until_pauses_a_run_that_resumes_to_the_straight_weights(tmp_path, pairs):
+    config = TrainConfig(steps=8, schedule="cosine", warmup_steps=2, l1_warmup=0.5, **FAST)
+    train(pairs[:4], tmp_path / "straight", config, progress=False)
+    part = train(pairs[:4], tmp_path / "split", config, until=3, progress=False)
+    assert (part.step, part.finished) == (3, False)
+    done = train(pairs[:4], tmp_path / "split", config, resume=True, progress=False)
+    assert done.finished
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "split")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_cosine_run_cannot_be_resumed_to_another_length(tmp_path, pairs):
+    config = TrainConfig(steps=4, schedule="cosine", **FAST)
+    train(pairs[:4], tmp_path / "run", config, progress=False)
+    with pytest.raises(RunConflict, match="steps"):
+        train(pairs[:4], tmp_path / "run", TrainConfig(steps=6, schedule="cosine", **FAST), resume=True,
+              progress=False)
+
+
+def test_init_weights_starts_a_new_schedule_from_another_models_weights(tmp_path, pairs):
+    first = train(pairs[:4], tmp_path / "first", TrainConfig(steps=4, **FAST), progress=False)
+    warm = train(pairs[4:8], tmp_path / "warm", TrainConfig(steps=4, **FAST), progress=False,
+                 init_weights=tmp_path / "first")
+    cold = train(pairs[4:8], tmp_path / "cold", TrainConfig(steps=4, **FAST), progress=False)
+    assert warm.step == 4 and warm.history[0] != first.history[0]
+    assert not torch.equal(weights(tmp_path / "warm")["encoder.stem.weight"],
+                           weights(tmp_path / "cold")["encoder.stem.weight"])
+    recorded = json.loads((tmp_path / "warm" / "config.json").read_text())["data"]["init_weights"]
+    assert recorded["step"] == 4 and recorded["generator_sha256"] == \
+        checkpoint.require(tmp_path / "first").meta["sha256"][checkpoint.GENERATOR_FILE]
+
+
+def test_settings_from_json_become_configs():
+    c = TrainConfig(losses={"adv": 0.1}, augment_config={"crop": 32, "scale": [1.0, 1.5]}, betas=[0.9, 0.99])
+    assert c.losses.adv == 0.1 and c.augment_config.scale == (1.0, 1.5) and c.betas == (0.9, 0.99)
+    with pytest.raises(UmatError, match="augment_config"):
+        TrainConfig(augment_config={"nonsense": 1})
+    with pytest.raises(UmatError, match="schedule"):
+        TrainConfig(schedule="linear")
+    with pytest.raises(UmatError, match="l1_warmup"):
+        TrainConfig(l1_warmup=1.5)
+
+
+def test_validation_split_spreads_over_families_and_keeps_one_each(pairs):
+    from umat_al.data import Pair, validation_split
+
+    lib = [Pair(f"{f}-{i}", f, Path("s"), Path("m")) for f, n in (("a", 5), ("b", 3), ("c", 1)) for i in range(n)]
+    fit, val = validation_split(lib, 3, seed=0)
+    assert sorted(p.family for p in val) == ["a", "a", "b"] and len(fit) == 6
+    assert {p.family for p in fit} == {"a", "b", "c"}
+    assert {p.code for p in validation_split(list(reversed(lib)), 3, seed=0)[1]} == {p.code for p in val}
+    fit, val = validation_split(lib, 7, seed=0)  # 6 spare members, then the last of the largest family
+    assert len(val) == 7 and sorted(p.family for p in fit) == ["b", "c"]
+    with pytest.raises(UmatError, match="carve-out of 9 materials does not fit 9"):
+        validation_split(lib, 9, seed=0)

@@ -7,6 +7,9 @@ Layout of a run directory::
                                state.pt                   optimisers, RNG states (torch.save)
                                meta.json                  step, model configs, sha256 of the files above
     RUN/checkpoints/LATEST                                name of the newest complete step dir
+    RUN/checkpoints/best-000300/generator.safetensors     the model selected on validation (if any)
+                               state.pt, meta.json        (no discriminator, an empty state)
+    RUN/checkpoints/BEST                                  name of the best-* dir
 
 A checkpoint is assembled in a hidden temp directory and renamed into place (`os.replace`),
 then LATEST is replaced the same way, so a kill at any moment leaves either the previous
@@ -30,6 +33,7 @@ from umat_al.errors import BadCheckpoint
 
 CHECKPOINTS = "checkpoints"
 LATEST = "LATEST"
+BEST = "BEST"
 GENERATOR_FILE = "generator.safetensors"
 DISCRIMINATOR_FILE = "discriminator.safetensors"
 STATE_FILE = "state.pt"
@@ -89,13 +93,17 @@ def _fsync_dir(path: Path) -> None:
 
 def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
          discriminator: torch.nn.Module | None, state: dict[str, Any],
-         meta: dict[str, Any], keep: int = 2) -> Checkpoint:
-    """Write checkpoint `step` of the run, point LATEST at it, keep the newest `keep`."""
+         meta: dict[str, Any], keep: int = 2, best: bool = False) -> Checkpoint:
+    """Write checkpoint `step` of the run, point LATEST at it, keep the newest `keep`.
+
+    `best=True` writes the validation-selected model instead: `best-<step>`, named by BEST,
+    and only the newest one is kept; LATEST and the step dirs are untouched.
+    """
     from safetensors.torch import save_file
 
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
-    name = f"step-{step:07d}"
+    name = f"{'best' if best else 'step'}-{step:07d}"
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=root))
     try:
         files = {GENERATOR_FILE: generator}
@@ -120,8 +128,8 @@ def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _write_latest(root, name)
-    _prune(root, keep=keep, current=name)
+    _write_pointer(root, BEST if best else LATEST, name)
+    _prune(root, keep=1 if best else keep, current=name, prefix="best" if best else "step")
     return Checkpoint(final, step, full_meta)
 
 
@@ -139,31 +147,33 @@ def adopt(run_dir: str | Path, ckpt: Checkpoint) -> Checkpoint:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-    _write_latest(root, final.name)
+    _write_pointer(root, LATEST, final.name)
     return Checkpoint(final, ckpt.step, ckpt.meta)
 
 
-def _write_latest(root: Path, name: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{LATEST}.", suffix=".tmp", dir=root)
+def _write_pointer(root: Path, pointer: str, name: str) -> None:
+    """Atomically make the file `pointer` (LATEST or BEST) name the checkpoint dir `name`."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{pointer}.", suffix=".tmp", dir=root)
     with os.fdopen(fd, "w") as f:
         f.write(name + "\n")
         f.flush()
         os.fsync(f.fileno())
     os.chmod(tmp, 0o666 & ~_umask())
-    os.replace(tmp, root / LATEST)
+    os.replace(tmp, root / pointer)
     _fsync_dir(root)
 
 
-def _prune(root: Path, *, keep: int, current: str) -> None:
-    """Delete older step dirs beyond the newest `keep`, and temp dirs of dead writers."""
-    steps = sorted(p for p in root.glob("step-*") if p.is_dir())
+def _prune(root: Path, *, keep: int, current: str, prefix: str = "step") -> None:
+    """Delete older `prefix`-* dirs beyond the newest `keep`, and temp dirs of dead writers."""
+    steps = sorted(p for p in root.glob(f"{prefix}-*") if p.is_dir())
     for old in steps[:-keep] if keep > 0 else []:
         if old.name != current:
             shutil.rmtree(old, ignore_errors=True)
-    for stale in root.glob(".step-*.tmp"):
+    for stale in root.glob(f".{prefix}-*.tmp"):
         shutil.rmtree(stale, ignore_errors=True)
-    for stale in root.glob(f".{LATEST}.*.tmp"):
-        stale.unlink(missing_ok=True)
+    for pointer in (LATEST, BEST):
+        for stale in root.glob(f".{pointer}.*.tmp"):
+            stale.unlink(missing_ok=True)
 
 
 def find(path: str | Path) -> Checkpoint | None:
@@ -187,6 +197,17 @@ def find(path: str | Path) -> Checkpoint | None:
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise BadCheckpoint(f"{ckpt_dir / META_FILE}: unreadable checkpoint metadata ({e})") from None
     return Checkpoint(ckpt_dir, step, meta)
+
+
+def find_best(run_dir: str | Path) -> Checkpoint | None:
+    """The validation-selected checkpoint BEST names, or None if the run has none."""
+    pointer = Path(run_dir) / CHECKPOINTS / BEST
+    if not pointer.is_file():
+        return None
+    best = pointer.parent / pointer.read_text().strip()
+    if not (best / META_FILE).is_file():
+        raise BadCheckpoint(f"{pointer} names {best.name}, which is missing or incomplete")
+    return find(best)
 
 
 def require(path: str | Path) -> Checkpoint:
@@ -249,8 +270,9 @@ def build_generator_from(ckpt: Checkpoint) -> torch.nn.Module:
 
 
 def load_generator(run_dir: str | Path) -> torch.nn.Module:
-    """The trained generator of a run (its LATEST checkpoint), in eval mode."""
-    ckpt = require(run_dir)
+    """The trained generator of a run, in eval mode: the validation-selected one (BEST) where the
+    run chose one, else its LATEST checkpoint (or the step dir `run_dir` names)."""
+    ckpt = (find_best(run_dir) if not (Path(run_dir) / META_FILE).is_file() else None) or require(run_dir)
     model = load_weights(build_generator_from(ckpt), ckpt, GENERATOR_FILE)
     model.eval()
     model.checkpoint = identity(ckpt)

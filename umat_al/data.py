@@ -101,6 +101,33 @@ def holdout_split(pairs: Sequence[Pair], *, fraction: float = 0.1,
     return [p for p in pairs if p.code not in held], [p for p in pairs if p.code in held]
 
 
+def validation_split(pairs: Sequence[Pair], count: int, *, seed: int = 0) -> tuple[list[Pair], list[Pair]]:
+    """(fit, val): `count` of the pairs carved out for model selection, spread over families.
+
+    Families take turns, largest first (ties by name), each giving its member with the smallest
+    seeded hash; a family gives its last member only once no family has two left, so every
+    family keeps one to train on while it can.  At least one pair is always left to fit: a larger
+    `count` raises UmatError.  Both lists keep the input order, and the split depends only on
+    (codes, families, count, seed).
+    """
+    if not 0 <= count < len(pairs):
+        raise UmatError(f"a validation carve-out of {count} materials does not fit {len(pairs)} measured ones "
+                        f"(at least one must be left to train on); measure more, or lower val_fraction / "
+                        f"val_min (val_fraction=0 trains without one)")
+    by_family: dict[str, list[Pair]] = defaultdict(list)
+    for p in pairs:
+        by_family[p.family].append(p)
+    ranked = [sorted(m, key=lambda p: _hash_key(p.code, seed))
+              for _, m in sorted(by_family.items(), key=lambda kv: (-len(kv[1]), kv[0]))]
+    turns = [q[:-1] for q in ranked] + [q[-1:] for q in ranked]  # spare members first, last ones after
+    held: list[str] = []
+    while len(held) < count:
+        for q in turns[:len(ranked)] if any(turns[:len(ranked)]) else turns[len(ranked):]:
+            if q and len(held) < count:
+                held.append(q.pop(0).code)
+    return [p for p in pairs if p.code not in held], [p for p in pairs if p.code in held]
+
+
 def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(scan (3,H,W), maps (5,H,W), ppi) as float32, checked and with unit normals."""
     from umat_al import io

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import random
 import time
 from collections.abc import Sequence
@@ -35,15 +36,20 @@ from umat_al import checkpoint
 from umat_al.augment import Augment, AugmentConfig
 from umat_al.data import Pair, PairDataset, pairs_from_paths
 from umat_al.errors import RunConflict, UmatError
-from umat_al.losses import LossConfig, discriminator_loss, generator_loss
+from umat_al.losses import LossConfig, discriminator_loss, generator_loss, l1_per_map
 
-#: Settings that change only how long a run goes or how often it reports; a resume may change them.
-PROGRESS_ONLY = ("steps", "val_every", "ckpt_every", "log_every")
+#: Settings that change only how often a run reports or saves; a resume may change them.  `steps`
+#: too, unless it sets the length of a cosine schedule or of the L1 warm-up (`TrainConfig.progress_only`).
+PROGRESS_ONLY = ("val_every", "ckpt_every", "log_every")
+SCHEDULES = ("constant", "cosine")
+#: What model selection may minimise: keys of `validate` (lower is better).
+SELECT_ON = ("l1", "l_brdf", "angular_deg", "l1_roughness", "l1_specular")
 HELDOUT = "heldout.json"
 #: Layout of the models and batches while training: channels-last convolutions are ~20% faster
 #: on CPU (oneDNN) for the tiny preset (bench/bench_train_step.py prints the ratio).
 MEMORY_FORMAT = torch.channels_last
 BASELINE_LOSSES = LossConfig(adv=0.0, style=0.0, freq=0.0, cons=0.0, cutmix_prob=0.0)
+
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,21 @@ class TrainConfig:
     `baseline`: the ablation's starting point, the same `preset` architecture trained with
     the per-map L1 terms only (no discriminator, style or frequency loss) and no augmentation
     beyond random crops.  `adversarial=False` drops only the discriminator.
+
+    The schedule: the learning rates rise linearly over `warmup_steps`, then stay (`constant`)
+    or fall along a half cosine to 0 at `steps` (`cosine`).  For the first `l1_warmup` share of
+    the steps the generator learns the maps with the per-map L1 terms alone (no discriminator,
+    style or frequency term, no D step): the paper's other losses sharpen a generator that
+    already works, they do not start one.  From then on the discriminator steps (and L_adv
+    counts) on every `d_every`-th step only.
+
+    Model selection (`select_best`, needs validation pairs): after every validation whose
+    `select_on` (a key of `validate`: `l1`, the per-map L1 the model is fitted on, by default;
+    L_BRDF of a handful of materials swings too much to choose by) is the lowest so far, that
+    generator is saved as the run's BEST checkpoint, which
+    `checkpoint.load_generator` returns; with `patience` > 0 training stops once that many
+    validations in a row brought no improvement.  Never select on the materials a model is
+    then reported on.
     """
 
     preset: str = "small"
@@ -68,17 +89,46 @@ class TrainConfig:
     ckpt_every: int = 500
     log_every: int = 10
     cutmix_warmup: int = 1000
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    l1_warmup: float = 0.0
+    d_every: int = 1
+    select_best: bool = False
+    select_on: str = "l1"
+    patience: int = 0
     adversarial: bool = True
     baseline: bool = False
     augment: bool = True
     losses: LossConfig = LossConfig()
-    augment_config: AugmentConfig = AugmentConfig(max_angle=10.0)
+    # Neither turned nor flipped upside down: a flatbed's lamp lights the swatch from one side of
+    # the sensor line (+Y, a weaker reflector at -Y; umat_al.synth.flatbed), so shading says which
+    # way a normal leans only in that frame.  Left-right mirrors keep the lamp where it is; quarter
+    # turns, rotations and vertical flips move it and teach shading that no scan shows.
+    augment_config: AugmentConfig = AugmentConfig(rot90=False, vflip=0.0)
     generator: dict[str, Any] = field(default_factory=dict)  # overrides of the preset (p_drop=…)
 
     def __post_init__(self):
-        for name in ("steps", "batch", "patch", "val_every", "ckpt_every", "log_every"):
+        for name, kind in (("losses", LossConfig), ("augment_config", AugmentConfig)):  # from JSON settings
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                fields = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+                try:
+                    object.__setattr__(self, name, kind(**fields))
+                except TypeError as e:
+                    raise UmatError(f"TrainConfig.{name}: {e}") from None
+        object.__setattr__(self, "betas", tuple(self.betas))
+        for name in ("steps", "batch", "patch", "val_every", "ckpt_every", "log_every", "d_every"):
             if getattr(self, name) < 1:
                 raise UmatError(f"TrainConfig.{name} = {getattr(self, name)}: must be >= 1")
+        if self.schedule not in SCHEDULES:
+            raise UmatError(f"TrainConfig.schedule = {self.schedule!r}: expected one of {', '.join(SCHEDULES)}")
+        if self.select_on not in SELECT_ON:
+            raise UmatError(f"TrainConfig.select_on = {self.select_on!r}: expected one of {', '.join(SELECT_ON)}")
+        if not 0.0 <= self.l1_warmup <= 1.0:
+            raise UmatError(f"TrainConfig.l1_warmup = {self.l1_warmup}: a share of the steps, expected 0..1")
+        if self.warmup_steps < 0 or self.patience < 0:
+            raise UmatError(f"TrainConfig: warmup_steps ({self.warmup_steps}) and patience ({self.patience}) "
+                            f"must be >= 0")
         if self.baseline:
             object.__setattr__(self, "adversarial", False)
             object.__setattr__(self, "augment", False)
@@ -89,6 +139,23 @@ class TrainConfig:
     def as_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self), default=str))
 
+    @property
+    def progress_only(self) -> tuple[str, ...]:
+        """The settings a resume may change: `steps` only where no schedule depends on it."""
+        fixed_length = self.schedule == "cosine" or 0.0 < self.l1_warmup < 1.0
+        return PROGRESS_ONLY if fixed_length else (*PROGRESS_ONLY, "steps")
+
+    def lr_factor(self, step: int) -> float:
+        """The learning rates' multiplier for optimisation step `step` (0-based)."""
+        warm = min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps else 1.0
+        if self.schedule == "cosine":
+            return warm * 0.5 * (1.0 + math.cos(math.pi * min(1.0, step / self.steps)))
+        return warm
+
+    def sharpening(self, step: int) -> bool:
+        """Whether step `step` (0-based) trains with every loss, past the L1 warm-up."""
+        return step >= round(self.l1_warmup * self.steps)
+
 
 @dataclass
 class TrainResult:
@@ -98,6 +165,21 @@ class TrainResult:
     val_history: list[dict[str, float]]
     model: torch.nn.Module
     seconds: float
+    best: dict[str, float] | None = None  # {"step", select_on: value} of the BEST checkpoint
+    stopped: bool = False                 # ended early: `patience` validations without improvement
+
+    steps: int = 0                        # the run's length (config.steps)
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run is complete: all its steps done, or stopped early."""
+        return self.stopped or self.step >= self.steps
+
+
+def _mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Each logged loss averaged over the steps that computed it (the D loss is not on every step)."""
+    keys = dict.fromkeys(k for r in rows for k in r)
+    return {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
 
 
 def _as_pairs(items: Sequence) -> list[Pair]:
@@ -127,12 +209,15 @@ def _prepare_run(out: Path, config: TrainConfig, data: dict, *, resume: bool) ->
     except (OSError, ValueError) as e:
         raise RunConflict(f"{cfg_file}: unreadable ({e}); choose another --out") from None
 
+    free = config.progress_only
+    defaults = TrainConfig().as_dict()  # a run recorded before a setting existed had its default
+
     def fixed(rec: dict) -> dict:
-        return {**rec, "train": {k: v for k, v in rec.get("train", {}).items() if k not in PROGRESS_ONLY}}
+        return {**rec, "train": {k: v for k, v in {**defaults, **rec.get("train", {})}.items() if k not in free}}
 
     if fixed(old) != fixed(record):
         changed = sorted(k for k in set(old.get("train", {})) | set(record["train"])
-                         if k not in PROGRESS_ONLY and old.get("train", {}).get(k) != record["train"].get(k))
+                         if k not in free and fixed(old)["train"].get(k) != fixed(record)["train"].get(k))
         what = f"settings {changed}" if changed else "training data"
         raise RunConflict(f"{out}: holds a different run (its {what} differ); choose another --out")
     ckpt = checkpoint.find(out)
@@ -160,15 +245,18 @@ def _set_rng_state(state: dict[str, Any], gens: dict[str, torch.Generator]) -> N
 
 
 def validate(model: torch.nn.Module, dataset: PairDataset, *, tile: int = 512) -> dict[str, float]:
-    """Table-2 metrics of `model` on whole images, averaged over the pairs of `dataset`."""
+    """Table-2 metrics of `model` on whole images, and `l1` (the sum of the per-map L1 terms, the
+    objective's own measure), averaged over the pairs of `dataset`."""
     from umat_al.infer import predict_tiled
     from umat_al.metrics import table2
 
     rows = []
     for i in range(len(dataset)):
         scan, maps = dataset[i]
-        pred = predict_tiled(model, scan, tile=tile, overlap=min(64, tile // 4)).maps
-        rows.append(table2(torch.from_numpy(maps), torch.from_numpy(pred)))
+        pred = torch.from_numpy(predict_tiled(model, scan, tile=tile, overlap=min(64, tile // 4)).maps)
+        truth = torch.from_numpy(maps)
+        l1 = sum(float(v) for v in l1_per_map(pred[None], truth[None]).values())
+        rows.append({**table2(truth, pred), "l1": l1})
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
@@ -201,11 +289,17 @@ def train_step(G: torch.nn.Module, D: torch.nn.Module | None, opt_g: torch.optim
 
 def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfig(), *,
           val_pairs: Sequence | None = None, resume: bool = False, progress: bool = True,
-          split: dict[str, Any] | None = None, init_from: str | Path | None = None) -> TrainResult:
+          split: dict[str, Any] | None = None, init_from: str | Path | None = None,
+          init_weights: str | Path | None = None, until: int | None = None) -> TrainResult:
     """Train on `pairs` (Pair or (scan_path, maps_path)); checkpoints and logs go to `out_dir`.
 
     `val_pairs` are the held-out materials: validated on every `val_every` steps and listed,
     with the training codes and `split` (how they were chosen), in out_dir/heldout.json.
+    `until` stops this call at that step (checkpointed; resume to go on) without changing the
+    schedule, which always spans `config.steps`.
+
+    `init_weights` (a run directory or checkpoint) starts the generator from that model's weights
+    (its BEST where it has one): a new run with its own optimiser and schedule from step 0.
 
     `init_from` (another run directory, or one of its checkpoints) warm-starts a new run: it
     begins where that checkpoint ends, with its weights, optimiser and RNG states and its step,
@@ -219,9 +313,16 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     out = Path(out_dir)
     pairs, val = _as_pairs(pairs), _as_pairs(val_pairs or [])
     data: dict[str, Any] = {"train": _describe(pairs), "val": _describe(val)}
+    if config.select_best and not val:
+        raise UmatError("select_best needs validation materials (val_pairs): none were given")
     init = checkpoint.require(init_from) if init_from is not None else None
     if init is not None:
         data["init_from"] = {"checkpoint": str(init.path.resolve()), "step": init.step}
+    start = None
+    if init_weights is not None:
+        start = checkpoint.find_best(init_weights) or checkpoint.require(init_weights)
+        data["init_weights"] = {"checkpoint": str(start.path.resolve()), "step": start.step,
+                                "generator_sha256": start.meta.get("sha256", {}).get(checkpoint.GENERATOR_FILE)}
     ckpt = _prepare_run(out, config, data, resume=resume)
     if ckpt is None and init is not None:
         ckpt = checkpoint.adopt(out, init)
@@ -244,7 +345,8 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
             for k, name in enumerate(("data", "augment", "loss"))}
 
     G = build_generator(config.preset, **config.generator).to(memory_format=MEMORY_FORMAT)
-    D = build_discriminator(config.preset).to(memory_format=MEMORY_FORMAT) if config.adversarial else None
+    sharpens = config.adversarial and config.l1_warmup < 1.0  # an L1-only run needs no discriminator
+    D = build_discriminator(config.preset).to(memory_format=MEMORY_FORMAT) if sharpens else None
     opt_g = torch.optim.AdamW(G.parameters(), lr=config.lr_g, betas=config.betas, weight_decay=config.weight_decay)
     opt_d = torch.optim.AdamW(D.parameters(), lr=config.lr_d, betas=config.betas,
                               weight_decay=config.weight_decay) if D is not None else None
@@ -252,7 +354,11 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     history: list[dict[str, float]] = []
     val_history: list[dict[str, float]] = []
     window: list[dict[str, float]] = []
+    best: dict[str, float] | None = None
+    stale, stopped = 0, False
     step = 0
+    if ckpt is None and start is not None:
+        checkpoint.load_weights(G, start, checkpoint.GENERATOR_FILE)
     if ckpt is not None:
         checkpoint.load_weights(G, ckpt, checkpoint.GENERATOR_FILE)
         if D is not None:
@@ -263,6 +369,7 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
             opt_d.load_state_dict(state["opt_d"])
         _set_rng_state(state["rng"], gens)
         history, val_history, window = state["history"], state["val_history"], state["window"]
+        best, stale, stopped = state.get("best"), state.get("stale", 0), state.get("stopped", False)
         step = ckpt.step
 
     meta = {"preset": config.preset, "generator": G.config, "discriminator": D.config if D is not None else None,
@@ -270,41 +377,63 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
 
     def save_all() -> None:
         state = {"opt_g": opt_g.state_dict(), "opt_d": opt_d.state_dict() if opt_d is not None else None,
-                 "rng": _rng_state(gens), "history": history, "val_history": val_history, "window": window}
+                 "rng": _rng_state(gens), "history": history, "val_history": val_history, "window": window,
+                 "best": best, "stale": stale, "stopped": stopped}
         checkpoint.save(out, step=step, generator=G, discriminator=D, state=state, meta=meta)
         checkpoint.write_json_atomic(out / "history.json", {
             "step": step, "steps": config.steps, "patch": patch, "train": flushed(), "val": val_history,
-            "seconds": time.perf_counter() - t_start})
+            "best": best, "stopped": stopped, "seconds": time.perf_counter() - t_start})
+
+    def validate_and_select() -> None:
+        nonlocal best, stale, stopped
+        val_history.append({"step": step, **validate(G, val_set)})
+        G.train()
+        if not config.select_best:
+            return
+        score = val_history[-1][config.select_on]
+        if best is None or score < best[config.select_on]:
+            best, stale = {"step": step, config.select_on: score}, 0
+            checkpoint.save(out, step=step, generator=G, discriminator=None, state={}, meta=meta, best=True)
+        else:
+            stale += 1
+            stopped = bool(config.patience) and stale >= config.patience
 
     def flushed() -> list[dict[str, float]]:
         """The history plus the mean of the unfinished log window (kept apart so a resume matches)."""
         if not window:
             return history
-        return history + [{"step": step, **{k: float(np.mean([r[k] for r in window])) for k in window[0]}}]
+        return history + [{"step": step, **_mean_rows(window)}]
 
+    end = config.steps if until is None else max(0, min(config.steps, until))
+    l1_only = dataclasses.replace(config.losses, adv=0.0, style=0.0, freq=0.0)
     bar = _Progress(enabled=progress, total=config.steps, done=step)
     try:
         G.train()
-        while step < config.steps:
+        while step < end and not stopped:
             if augment is None:
                 x, y = dataset.sample(config.batch, patch, generator=gens["data"])
             else:
                 views = [augment(s, m, generator=gens["augment"])
                          for s, m in dataset.draw(config.batch, generator=gens["data"])]
                 x, y = torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views])
-            losses = dataclasses.replace(config.losses, cutmix_prob=config.losses.cutmix_prob
-                                         * min(1.0, step / config.cutmix_warmup))
-            row = train_step(G, D, opt_g, opt_d, x.contiguous(memory_format=MEMORY_FORMAT),
+            for opt, lr in ((opt_g, config.lr_g), (opt_d, config.lr_d)):
+                for group in opt.param_groups if opt is not None else ():
+                    group["lr"] = lr * config.lr_factor(step)
+            sharp = config.sharpening(step)
+            d_now = D if sharp and D is not None and step % config.d_every == 0 else None
+            losses = config.losses if sharp else l1_only
+            losses = dataclasses.replace(losses, adv=losses.adv if d_now is not None else 0.0,
+                                         cutmix_prob=losses.cutmix_prob * min(1.0, step / config.cutmix_warmup))
+            row = train_step(G, d_now, opt_g, opt_d, x.contiguous(memory_format=MEMORY_FORMAT),
                              y.contiguous(memory_format=MEMORY_FORMAT), losses=losses, generator=gens["loss"])
             step += 1
             window.append(row)
             if step % config.log_every == 0:
-                history.append({"step": step, **{k: float(np.mean([r[k] for r in window])) for k in window[0]}})
+                history.append({"step": step, **_mean_rows(window)})
                 window = []
             if val_set is not None and (step % config.val_every == 0 or step == config.steps):
-                val_history.append({"step": step, **validate(G, val_set)})
-                G.train()
-            if step % config.ckpt_every == 0 or step == config.steps:
+                validate_and_select()
+            if step % config.ckpt_every == 0 or step in (config.steps, end) or stopped:
                 save_all()
             bar.update(step, row, val_history[-1] if val_history else None)
         if ckpt is not None and ckpt.step >= config.steps and not (out / "history.json").exists():
@@ -315,7 +444,7 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
         torch.utils.deterministic.fill_uninitialized_memory = fill
     G.eval()
     return TrainResult(step=step, run_dir=out, history=flushed(), val_history=val_history, model=G,
-                       seconds=time.perf_counter() - t_start)
+                       seconds=time.perf_counter() - t_start, best=best, stopped=stopped, steps=config.steps)
 
 
 class _Progress:

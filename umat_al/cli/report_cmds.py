@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS
 from umat_al.cli import app
 from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
 
@@ -50,27 +51,10 @@ def _csv(value: str, what: str) -> list[str]:
 
 
 def _settings(items: list[str]) -> dict:
-    """--set KEY=VALUE (JSON values where they parse) into Campaign.settings; train.KEY nests."""
-    from pipelines.jobs import DEFAULTS
-    from umat_al.errors import UmatError
+    """--set KEY=VALUE into Campaign.settings (pipelines.jobs.parse_settings)."""
+    from pipelines.jobs import parse_settings
 
-    out: dict = {}
-    for item in items:
-        key, eq, text = item.partition("=")
-        if not eq:
-            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            value = json.loads(text)
-        except ValueError:
-            value = text
-        if key.startswith("train."):
-            out.setdefault("train", {})[key.removeprefix("train.")] = value
-        elif key in DEFAULTS and key != "train":
-            out[key] = value
-        else:
-            raise UmatError(f"--set {key}: unknown setting; known: "
-                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
-    return out
+    return parse_settings(items)
 
 
 @app.command()
@@ -81,32 +65,46 @@ def experiment(
     = "sigma_brdf,random,sigma_normals,sigma_rough,sigma_spec",
     budgets: Annotated[str, typer.Option("--budgets", help="Increasing % of the pool to measure.")]
     = "10,20,40,60,80,100",
-    preset: Annotated[str, typer.Option("--preset", help="Model preset: tiny, small, paper.")] = "small",
-    steps: Annotated[Optional[int], typer.Option("--steps", help="Training steps per round (default: 2000).")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the cold start, training and random picks.")] = 0,
+    preset: Annotated[str, typer.Option("--preset", help="Model preset: tiny, small, paper.")] = DEFAULT_PRESET,
+    steps: Annotated[Optional[int], typer.Option("--steps", help="The most training steps a round may take "
+                                                 f"(default: {DEFAULT_STEPS}).")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the cold start, training and random picks "
+                                                "(default: 0).")] = None,
+    seeds: Annotated[Optional[str], typer.Option(
+        "--seeds", help="Comma-separated seeds (0,1,2): every strategy runs once with each, and the comparison "
+                        "reports the mean over seeds with intervals. Default: the one --seed.")] = None,
     name: Annotated[Optional[str], typer.Option("--name", help="Experiment name (default: the library folder's).")] = None,
     options: Annotated[Optional[list[str]], typer.Option(
         "--set", help="Campaign setting KEY=VALUE (samples, tile, …, train.KEY), as `campaign create`.")] = None,
     db: Annotated[Optional[str], typer.Option(
         "--db", help="Catalog for the experiment, URL or SQLite file (default: ./experiment-NAME.db).")] = None,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes driving the strategies "
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes driving the campaigns "
                                       "(one torch thread each); use the number of cores.")] = 1,
     as_json: JsonOption = False,
 ) -> None:
-    """Run the paper's active-learning experiment: one campaign per strategy, then a comparison report.
+    """Run the paper's active-learning experiment: one campaign per strategy and seed, then a comparison report.
 
     The strategies share one catalog; each trains only on the materials it asked for.  With
-    --jobs N they run in N processes side by side (same rounds as one process).
+    --seeds every strategy runs with each seed (campaigns NAME-STRATEGY-sSEED; one cold start
+    per seed, shared by its strategies), and the comparison gives the mean over seeds with
+    intervals, the difference against random, and the share of the pool σ_BRDF needs to match
+    random.  With --jobs N the campaigns run in N processes side by side (same rounds as one
+    process).
 
-    Run again, it carries on where it stopped.
+    Run again with the same arguments, it carries on where it stopped.
 
-    Example: umat-al experiment --library lib --strategies sigma_brdf,random --budgets 10,20,40 --preset tiny --steps 200
+    Example: umat-al experiment --library lib --strategies sigma_brdf,random --budgets 10,20,40 --preset tiny --steps 200 --seeds 0,1,2
     """
     from pipelines.campaigns import parse_budgets
-    from pipelines.experiment import ExperimentConfig, run_experiment
+    from pipelines.experiment import ExperimentConfig, parse_seeds, run_experiment
+    from umat_al.errors import UmatError
 
+    if seed is not None and seeds is not None:
+        raise UmatError(f"--seed {seed} and --seeds {seeds}: give one of them "
+                        f"(--seeds {seed} is the same as --seed {seed})")
     config = ExperimentConfig(library=library, strategies=_csv(strategies, "strategy"),
-                              budgets=parse_budgets(budgets), preset=preset, steps=steps, seed=seed, name=name,
+                              budgets=parse_budgets(budgets), preset=preset, steps=steps, seed=seed or 0,
+                              seeds=parse_seeds(seeds) if seeds is not None else None, name=name,
                               db=db, settings=_settings(options or []))
 
     def say(line: str) -> None:

@@ -12,6 +12,7 @@ import typer
 from rich import box
 from rich.table import Column, Table
 
+from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS
 from umat_al.cli import app
 from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
 
@@ -47,13 +48,6 @@ def _name(header: str, values: list[str]) -> Column:
     return Column(header, no_wrap=True, min_width=max(map(len, values), default=1))
 
 
-def _value(text: str):
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
-
-
 @campaigns.command("create")
 @user_errors
 def campaign_create(
@@ -62,8 +56,10 @@ def campaign_create(
                                           "sigma_rough, sigma_spec or sigma_brdf_diverse.")] = "sigma_brdf",
     budgets: Annotated[str, typer.Option("--budgets", help="Labelled share of the pool per round, in %.")]
     = "10,20,40,60,80,100",
-    preset: Annotated[str, typer.Option("--preset", help="Model size: tiny, small or paper.")] = "small",
-    steps: Annotated[int, typer.Option("--steps", help="Training steps per round.")] = 2000,
+    preset: Annotated[str, typer.Option("--preset", help="Model size: tiny, small or paper.")] = DEFAULT_PRESET,
+    steps: Annotated[int, typer.Option("--steps", help="The most training steps a round may take; a round "
+                                       "trains `epochs` passes over its materials (--set epochs=300, "
+                                       "min_steps=200; epochs=0: exactly this many).")] = DEFAULT_STEPS,
     seed: Annotated[int, typer.Option("--seed", help="Seed of training, cold start and random picks.")] = 0,
     warm_start: Annotated[bool, typer.Option("--warm-start", help="Start each round from the previous "
                                              "round's weights (default: from scratch, as the paper).")] = False,
@@ -81,21 +77,9 @@ def campaign_create(
     """
     from catalog.db import open_catalog
     from pipelines.campaigns import create_campaign, describe, get_campaign, parse_budgets
-    from pipelines.jobs import DEFAULTS
-    from umat_al.errors import UmatError
+    from pipelines.jobs import parse_settings
 
-    settings: dict = {}
-    for item in options or []:
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
-        if key.startswith("train."):
-            settings.setdefault("train", {})[key.removeprefix("train.")] = _value(value)
-        elif key in DEFAULTS and key != "train":
-            settings[key] = _value(value)
-        else:
-            raise UmatError(f"--set {key}: unknown setting; known: "
-                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
+    settings = parse_settings(options or [])
     with open_catalog(db, store) as cat:
         create_campaign(cat, name, strategy=strategy, budgets=parse_budgets(budgets), preset=preset, steps=steps,
                         seed=seed, warm_start=warm_start, labels=labels, settings=settings)
@@ -151,7 +135,9 @@ def round_run(campaign: CampaignOption = None, db: DbOption = None, store: Store
     from pipelines.rounds import run
 
     def log(line: str) -> None:
-        err_console.print(line, highlight=False, soft_wrap=True)
+        warning = line.startswith("warning:")  # e.g. a model that does not beat the trivial predictor
+        err_console.print(line, style="yellow" if warning else None, markup=not warning, highlight=False,
+                          soft_wrap=True)
 
     with open_catalog(db, store) as cat:
         result = run(cat, campaign, log=log, progress=sys.stderr.isatty())

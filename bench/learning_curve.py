@@ -1,0 +1,154 @@
+"""The learning curve of the round recipe: what one more measured swatch buys.
+
+    .venv/bin/python bench/learning_curve.py --library LIB [--fractions 10,20,40,60,80,100]
+        [--seeds 0,1,2] [--preset tiny] [--steps 1500] [--out learning-curve] [--threads 1]
+        [--set train.l1_warmup=1.0 ...]
+
+The library's test split is the catalog's (`catalog.splits`: ~10% per family, the same seeded
+hash), the rest is the pool.  For every share of the pool and seed, a family-stratified random
+subset (the cold-start pick, `umat_al.strategies.stratified_random`) is trained exactly as a
+campaign's round trains it (`pipelines.jobs.round_training`: the validation carve-out, the
+epoch budget within [min_steps, --steps], the recipe of `pipelines.jobs.ROUND_TRAIN`) and
+evaluated on the test split beside the trivial predictor; `--set` changes campaign settings as
+`umat-al campaign create --set` does (e.g. `train.l1_warmup=0.8` to add the sharpening phase),
+and the results of other settings go to their own folder.  Each run's metrics are written to
+OUT/LIBNAME[-SETTINGS]/F-seedS.json as soon as it ends and its model stays beside it in F-seedS/,
+so a killed bench carries on where it stopped when run again.  Prints, per share, mean ± sd over the
+seeds of the test L_BRDF and angular error, and the ratio of the 100% values to the 10% ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from catalog.models import Campaign
+from catalog.splits import split_key
+from pipelines.evaluation import pool_means, test_metrics
+from pipelines.jobs import parse_settings, round_training, setting
+from umat_al import checkpoint
+from umat_al.data import read_library
+from umat_al.strategies import Candidate, stratified_random
+from umat_al.train import train
+
+REPORTED = ("l_brdf", "angular_deg", "rough_l1", "spec_l1", "trivial_l_brdf", "trivial_angular_deg",
+            "skill_l_brdf", "skill_angular_deg", "pearson_sigma_lbrdf", "spearman_sigma_lbrdf")
+
+
+def split(pairs, *, fraction: float = 0.1, seed: int = 0):
+    """(pool, test) as the catalog assigns them to a library imported in one go."""
+    by_family = defaultdict(list)
+    for p in pairs:
+        by_family[p.family].append(p)
+    test = set()
+    for members in by_family.values():
+        ranked = sorted(members, key=lambda p: split_key(seed, p.code))
+        test.update(p.code for p in ranked[:round(fraction * len(members))])
+    return [p for p in pairs if p.code not in test], [p for p in pairs if p.code in test]
+
+
+def subset(pool, share: float, seed: int):
+    """The family-stratified random `share` (%) of the pool a campaign's cold start would pick."""
+    k = min(len(pool), math.ceil(share * len(pool) / 100 - 1e-9))
+    picks = stratified_random([Candidate(p.code, p.family, 0.0, 0.0, 0.0, 0.0) for p in pool], k, seed=seed)
+    chosen = {c.code for c in picks}
+    return [p for p in pool if p.code in chosen]
+
+
+def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
+    """Train and evaluate one (share, seed); reuse its result file when it exists."""
+    result = out / f"{share:g}-seed{seed}.json"
+    if result.is_file():
+        return json.loads(result.read_text())
+    camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
+                    settings={"samples": args.samples, **args.settings})
+    measured = subset(pool, share, seed)
+    fit, val, config = round_training(camp, measured)
+    t0 = time.perf_counter()
+    trained = train(fit, out / f"{share:g}-seed{seed}", config, val_pairs=val, resume=True, progress=False)
+    train_s = time.perf_counter() - t0
+    model = checkpoint.load_generator(trained.run_dir)
+    pairs = [(p.code, p.family, p.scan, p.maps) for p in test]
+    metrics = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
+                           overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
+                           trivial=pool_means([p.maps for p in measured]))["test"]
+    row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
+           "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
+           "train_s": round(train_s, 1), "threads": torch.get_num_threads(),
+           **{k: metrics.get(k) for k in REPORTED}}
+    checkpoint.write_json_atomic(result, row)
+    return row
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """Mean ± sd over seeds per share, and the 100%/10% ratios where both were run."""
+    by_share = defaultdict(list)
+    for r in rows:
+        by_share[r["share"]].append(r)
+    lines, means = [], {}
+    for share in sorted(by_share):
+        group = by_share[share]
+        cells = []
+        for key in ("l_brdf", "angular_deg", "skill_l_brdf", "skill_angular_deg", "pearson_sigma_lbrdf"):
+            vals = [r[key] for r in group if r.get(key) is not None]
+            if not vals:
+                cells.append(f"{key} —")
+                continue
+            means[share, key] = statistics.mean(vals)
+            sd = statistics.stdev(vals) if len(vals) > 1 else float("nan")
+            cells.append(f"{key} {means[share, key]:.4f} ± {sd:.4f}")
+        cost = sum(r["train_s"] for r in group)
+        lines.append(f"{share:>5g}%  n={group[0]['n_measured']:<4} seeds={len(group)}  " + "  ".join(cells)
+                     + f"  train {cost:.0f} s")
+    low, high = min(by_share, default=None), max(by_share, default=None)
+    for key in ("angular_deg", "l_brdf"):
+        if low != high and (low, key) in means and (high, key) in means:
+            lines.append(f"{key}: {high:g}% / {low:g}% = {means[high, key] / means[low, key]:.3f}")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--library", type=Path, required=True, help="a synth library (manifest.csv)")
+    ap.add_argument("--fractions", default="10,20,40,60,80,100")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--steps", type=int, default=1500, help="the most steps a round may train")
+    ap.add_argument("--samples", type=int, default=12)
+    ap.add_argument("--out", type=Path, default=Path("learning-curve"))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                    help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
+    args = ap.parse_args()
+    args.settings = parse_settings(args.options)
+    torch.set_num_threads(args.threads)
+    shares = [float(v) for v in args.fractions.split(",")]
+    seeds = [int(v) for v in args.seeds.split(",")]
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit(f"--seeds {args.seeds}: a seed repeats")
+    pool, test = split(read_library(args.library))
+    out = args.out / "-".join([args.library.resolve().name, *sorted(args.options)])
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{args.library}: pool {len(pool)}, test {len(test)}; preset {args.preset}, at most {args.steps} steps, "
+          f"{args.threads} thread(s)", flush=True)
+    rows = []
+    for seed in seeds:
+        for share in shares:
+            row = run_one(pool, test, share, seed, args, out)
+            rows.append(row)
+            print(f"  {share:g}% seed {seed}: L_BRDF {row['l_brdf']:.4f} (trivial {row['trivial_l_brdf']:.4f}), "
+                  f"angular {row['angular_deg']:.2f}° (trivial {row['trivial_angular_deg']:.2f}°), "
+                  f"Pearson {row['pearson_sigma_lbrdf']}, {row['steps_done']} steps, {row['train_s']:.0f} s",
+                  flush=True)
+    print("\n".join(summary(rows)))
+
+
+if __name__ == "__main__":
+    main()
