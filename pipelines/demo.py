@@ -2,7 +2,7 @@
 active-learning rounds with the simulated gonioreflectometer, ending with the round report.
 
 Runs the same `umat-al` commands a curator would type, printing each one first.
-`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20] [--steps 1500]`
+`python -m pipelines.demo [--dir demo] [--n 280] [--size 256] [--budgets 10,20] [--steps 1500] [--epochs 200]`
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budgets", default="10,20")
     ap.add_argument("--steps", type=int, default=1500, help="most training steps a round may take (default 1500)")
     ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--epochs", type=int, default=200, help="passes over each round's materials (default 200)")
     ap.add_argument("--fresh", action="store_true", help="delete the demo folder first")
     a = ap.parse_args(argv)
 
@@ -57,9 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     sh("import", "measurements", "--manifest", str(test_manifest), "--instrument", "simulated", "--db", db)
     sh("status", "--db", db)
 
-    # the rounds' own recipe (pipelines.jobs.ROUND_TRAIN), each round from the last one's weights
+    # the rounds' own recipe (pipelines.jobs.ROUND_TRAIN) with 200 passes over each round's
+    # materials instead of 300, so that the demo fits ~10 minutes on two cores
     sh("campaign", "create", "demo", "--strategy", "sigma_brdf", "--budgets", a.budgets, "--preset", a.preset,
-       "--steps", str(a.steps), "--seed", "0", "--warm-start", "--set", "samples=12", "--db", db, check=False)
+       "--steps", str(a.steps), "--seed", "0", "--set", f"epochs={a.epochs}", "--set", "samples=12", "--db", db,
+       check=False)
     for _ in range(2 * len(a.budgets.split(",")) + 2):
         sh("round", "run", "--campaign", "demo", "--db", db)
         state = subprocess.run([str(Path(sys.executable).with_name("umat-al")), "round", "status", "--campaign",
