@@ -7,8 +7,8 @@
 The library's test split is the catalog's (`catalog.splits`: ~10% per family, the same seeded
 hash), the rest is the pool.  For every share of the pool and seed, a family-stratified random
 subset (the cold-start pick, `umat_al.strategies.stratified_random`) is trained exactly as a
-campaign's round trains it (`pipelines.jobs.round_training`: the validation carve-out, the
-epoch budget within [min_steps, --steps], the recipe of `pipelines.jobs.ROUND_TRAIN`) and
+campaign's round trains it (`pipelines.recipe.round_training`: the validation carve-out, the
+epoch budget within [min_steps, --steps], the recipe of `pipelines.recipe.ROUND_TRAIN`) and
 evaluated on the test split beside the trivial predictor; `--set` changes campaign settings as
 `umat-al campaign create --set` does (e.g. `train.l1_warmup=0.8` to add the sharpening phase),
 and the results of other settings go to their own folder.  Each run's metrics are written to
@@ -32,7 +32,7 @@ import torch
 from catalog.models import Campaign
 from catalog.splits import split_key
 from pipelines.evaluation import pool_means, test_metrics
-from pipelines.jobs import parse_settings, round_training, setting
+from pipelines.recipe import parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
 from umat_al.strategies import Candidate, stratified_random

@@ -24,7 +24,8 @@ from sqlalchemy import select
 from catalog.db import open_catalog
 from catalog.models import Campaign, Material
 from pipelines.evaluation import test_metrics
-from pipelines.jobs import round_training, setting, test_split
+from pipelines.jobs import test_split
+from pipelines.recipe import round_training, setting
 from pipelines.workspace import link_measurement, link_scan, round_dir
 from umat_al import checkpoint
 from umat_al.data import Pair

@@ -23,13 +23,14 @@ from sqlalchemy.orm import Session
 from catalog.db import Catalog
 from catalog.errors import CatalogConflict
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
+from pipelines.recipe import check_settings
 from umat_al.errors import UmatError
 from umat_al.strategies import get_strategy
 
 DEFAULT_BUDGETS = (10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 #: tiny: on a CPU it learns more per minute than small (issue 8's measurements, docs/learning.md).
 DEFAULT_PRESET = "tiny"
-#: The most steps a round trains; its budget is `epochs` over its materials (pipelines.jobs.DEFAULTS).
+#: The most steps a round trains; its budget is `epochs` over its materials (pipelines.recipe.DEFAULTS).
 DEFAULT_STEPS = 2000
 LABEL_MODES = ("catalog", "campaign")
 
@@ -91,8 +92,6 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
         raise UmatError(f"--steps {steps}: training needs at least 1 step")
     if labels not in LABEL_MODES:
         raise UmatError(f"labels {labels!r}: expected one of {', '.join(LABEL_MODES)}")
-    from pipelines.jobs import check_settings
-
     check_settings(settings or {})
     with cat.transaction(actor=actor) as tx:
         if tx.session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:

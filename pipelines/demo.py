@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     sh("import", "measurements", "--manifest", str(test_manifest), "--instrument", "simulated", "--db", db)
     sh("status", "--db", db)
 
-    # the rounds' own recipe (pipelines.jobs.ROUND_TRAIN) with 200 passes over each round's
+    # the rounds' own recipe (pipelines.recipe.ROUND_TRAIN) with 200 passes over each round's
     # materials instead of 300, so that the demo fits ~10 minutes on two cores
     sh("campaign", "create", "demo", "--strategy", "sigma_brdf", "--budgets", a.budgets, "--preset", a.preset,
        "--steps", str(a.steps), "--seed", "0", "--set", f"epochs={a.epochs}", "--set", "samples=12", "--db", db,

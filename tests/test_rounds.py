@@ -366,7 +366,7 @@ def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library):
 # --- the round's training budget and validation carve-out -----------------------------------------
 
 def test_a_rounds_steps_grow_with_its_materials_within_floor_and_cap():
-    from pipelines.jobs import round_steps
+    from pipelines.recipe import round_steps
 
     camp = Campaign(name="c", preset="tiny", steps=1000, seed=0, settings={"epochs": 100, "min_steps": 50})
     assert [round_steps(camp, n, 16) for n in (4, 40, 400)] == [50, 250, 1000]
@@ -385,7 +385,7 @@ def test_a_validation_carve_out_too_large_is_refused_before_training(tmp_path, l
 
 
 def test_set_parses_settings_and_refuses_unknown_ones():
-    from pipelines.jobs import parse_settings
+    from pipelines.recipe import parse_settings
 
     assert parse_settings(["epochs=50", "train.l1_warmup=1.0", "train.schedule=cosine"]) == \
         {"epochs": 50, "train": {"l1_warmup": 1.0, "schedule": "cosine"}}

@@ -51,8 +51,8 @@ def _csv(value: str, what: str) -> list[str]:
 
 
 def _settings(items: list[str]) -> dict:
-    """--set KEY=VALUE into Campaign.settings (pipelines.jobs.parse_settings)."""
-    from pipelines.jobs import parse_settings
+    """--set KEY=VALUE into Campaign.settings (pipelines.recipe.parse_settings)."""
+    from pipelines.recipe import parse_settings
 
     return parse_settings(items)
 

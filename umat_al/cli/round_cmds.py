@@ -77,7 +77,7 @@ def campaign_create(
     """
     from catalog.db import open_catalog
     from pipelines.campaigns import create_campaign, describe, get_campaign, parse_budgets
-    from pipelines.jobs import parse_settings
+    from pipelines.recipe import parse_settings
 
     settings = parse_settings(options or [])
     with open_catalog(db, store) as cat:

@@ -1,0 +1,129 @@
+"""How a round trains: the settings a campaign may override, the training recipe, the budget.
+
+`DEFAULTS` lists every campaign setting (`Campaign.settings`, `umat-al campaign create --set`);
+`ROUND_TRAIN` is the trainer's recipe for rounds (`umat_al.train.TrainConfig` fields, which the
+`train` setting overrides); `round_training` turns a round's measured materials into the
+materials it fits, its validation carve-out and its TrainConfig.  Measured in docs/learning.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+from catalog.models import Campaign
+from umat_al.errors import UmatError
+
+#: Settings a campaign may override (Campaign.settings), with their defaults.  A round's training
+#: budget: `epochs` passes over the materials it fits on (0: exactly `Campaign.steps` steps), at
+#: least `min_steps` and at most `Campaign.steps`; `val_fraction` of the measured pool materials
+#: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model.
+DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
+                            "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 2,
+                            "train": {}}
+#: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
+#: a model that learns within a round on a CPU.  The per-map L1 terms with AdamW at 2e-3 on a
+#: cosine schedule, batches of 16 crops of 64², the checkpoint with the lowest validation L1 kept.
+#: Augmentation keeps the scanner's lamp where it is (light from +Y): crops and left-right mirrors.
+#: The paper's adversarial, style and frequency terms are there to sharpen (train.l1_warmup=0.8
+#: adds them over the last fifth, the D on every d_every-th step); in a round's budget they made
+#: the maps worse (docs/learning.md), so they are off.
+ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
+                               "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 2,
+                               "select_best": True, "cutmix_warmup": 100,
+                               "augment_config": {"scale": (1.0, 1.0), "rot90": False, "vflip": 0.0, "hue": 0.0,
+                                                  "saturation": 0.0, "value": 0.0, "noise": 0.0, "blur_prob": 0.0,
+                                                  "erase_prob": 0.0}}
+
+
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items (JSON values where they parse) as Campaign.settings; train.KEY nests."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq:
+            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        if key.startswith("train."):
+            out.setdefault("train", {})[key.removeprefix("train.")] = value
+        elif key in DEFAULTS and key != "train":
+            out[key] = value
+        else:
+            raise UmatError(f"--set {key}: unknown setting; known: "
+                            + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
+    return out
+
+
+def setting(camp: Campaign, key: str) -> Any:
+    """A campaign's setting `key`, or its default."""
+    return (camp.settings or {}).get(key, DEFAULTS[key])
+
+
+def round_steps(camp: Campaign, n_fit: int, batch: int) -> int:
+    """A round's training steps: `epochs` passes over its `n_fit` materials, within
+    [`min_steps`, Campaign.steps]; exactly Campaign.steps where `epochs` is 0."""
+    epochs = setting(camp, "epochs")
+    if not epochs:
+        return camp.steps
+    return max(1, min(camp.steps, max(setting(camp, "min_steps"), math.ceil(epochs * n_fit / batch))))
+
+
+def training_config(camp: Campaign, *, n_fit: int, seed: int | None = None):
+    """The TrainConfig of a round fitting `n_fit` materials (another `seed` retrains one for the
+    noise check)."""
+    from umat_al.train import TrainConfig
+
+    options = {**ROUND_TRAIN, **setting(camp, "train")}
+    if not setting(camp, "val_fraction"):
+        options["select_best"] = False
+    try:
+        steps = round_steps(camp, n_fit, int(options.get("batch", TrainConfig.batch)))
+        return TrainConfig(**{"preset": camp.preset, "steps": steps, "seed": camp.seed if seed is None else seed,
+                              "ckpt_every": min(500, steps), "val_every": max(1, steps // 10), **options})
+    except TypeError as e:
+        raise UmatError(f"campaign {camp.name}: bad training setting ({e})") from None
+
+
+def validation_split(camp: Campaign, pairs: list) -> tuple[list, list]:
+    """(fit, val) of a round's measured materials: the campaign's validation carve-out."""
+    from umat_al.data import validation_split as carve
+
+    fraction = setting(camp, "val_fraction")
+    if not fraction:
+        return pairs, []
+    count = max(int(setting(camp, "val_min")), round(fraction * len(pairs)))
+    try:
+        return carve(pairs, count, seed=camp.seed)
+    except UmatError as e:
+        raise UmatError(f"campaign {camp.name}: {e}") from None
+
+
+def check_settings(settings: dict[str, Any]) -> None:
+    """Refuse campaign settings that cannot work, before anything is trained (UmatError)."""
+    from umat_al.train import TrainConfig
+
+    merged = {**DEFAULTS, **settings}
+    rules = {"epochs": (merged["epochs"], 0, None, "passes over a round's materials (0: Campaign.steps)"),
+             "min_steps": (merged["min_steps"], 1, None, "the fewest steps a round trains"),
+             "val_fraction": (merged["val_fraction"], 0, 0.5, "the share of the measured pool held out"),
+             "val_min": (merged["val_min"], 0, None, "the fewest validation materials")}
+    for key, (value, low, high, what) in rules.items():
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or value < low \
+                or (high is not None and value > high):
+            span = f"{low}..{high}" if high is not None else f">= {low}"
+            raise UmatError(f"setting {key}={value!r}: {what}, expected a number {span}")
+    try:
+        TrainConfig(**{**ROUND_TRAIN, **merged["train"]})
+    except TypeError as e:
+        raise UmatError(f"setting train: {e}") from None
+
+
+def round_training(camp: Campaign, pairs: list, *, seed: int | None = None):
+    """(fit, val, TrainConfig) of a round measuring `pairs` (umat_al.data.Pair): what `train` runs,
+    and what a bench retrains the same way."""
+    fit, val = validation_split(camp, pairs)
+    return fit, val, training_config(camp, n_fit=len(fit), seed=seed)
