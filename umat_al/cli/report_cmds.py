@@ -84,12 +84,12 @@ def experiment(
 ) -> None:
     """Run the paper's active-learning experiment: one campaign per strategy and seed, then a comparison report.
 
-    The strategies share one catalog; each trains only on the materials it asked for.  With
-    --seeds every strategy runs with each seed (campaigns NAME-STRATEGY-sSEED; one cold start
-    per seed, shared by its strategies), and the comparison gives the mean over seeds with
+    The strategies share one catalog; each trains only on the materials it asked for.  With the
+    option --seeds, every strategy runs with each seed (campaigns NAME-STRATEGY-sSEED; one cold
+    start per seed, shared by its strategies), and the comparison gives the mean over seeds with
     intervals, the difference against random, and the share of the pool σ_BRDF needs to match
-    random.  With --jobs N the campaigns run in N processes side by side (same rounds as one
-    process).
+    random.  With the option --jobs N, the campaigns run in N processes side by side (the same
+    rounds as one process).
 
     Run again with the same arguments, it carries on where it stopped.
 
