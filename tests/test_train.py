@@ -322,7 +322,7 @@ def test_init_weights_starts_a_new_schedule_from_another_models_weights(tmp_path
     first = train(pairs[:4], tmp_path / "first", TrainConfig(steps=4, **FAST), progress=False)
     warm = train(pairs[4:8], tmp_path / "warm", TrainConfig(steps=4, **FAST), progress=False,
                  init_weights=tmp_path / "first")
-    cold = train(pairs[4:8], tmp_path / "cold", TrainConfig(steps=4, **FAST), progress=False)
+    train(pairs[4:8], tmp_path / "cold", TrainConfig(steps=4, **FAST), progress=False)
     assert warm.step == 4 and warm.history[0] != first.history[0]
     assert not torch.equal(weights(tmp_path / "warm")["encoder.stem.weight"],
                            weights(tmp_path / "cold")["encoder.stem.weight"])

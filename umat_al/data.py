@@ -17,6 +17,7 @@ import hashlib
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
+from itertools import zip_longest
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,12 +120,8 @@ def validation_split(pairs: Sequence[Pair], count: int, *, seed: int = 0) -> tup
         by_family[p.family].append(p)
     ranked = [sorted(m, key=lambda p: _hash_key(p.code, seed))
               for _, m in sorted(by_family.items(), key=lambda kv: (-len(kv[1]), kv[0]))]
-    turns = [q[:-1] for q in ranked] + [q[-1:] for q in ranked]  # spare members first, last ones after
-    held: list[str] = []
-    while len(held) < count:
-        for q in turns[:len(ranked)] if any(turns[:len(ranked)]) else turns[len(ranked):]:
-            if q and len(held) < count:
-                held.append(q.pop(0).code)
+    spare = [p for turn in zip_longest(*(q[:-1] for q in ranked)) for p in turn if p is not None]
+    held = {p.code for p in (spare + [q[-1] for q in ranked])[:count]}
     return [p for p in pairs if p.code not in held], [p for p in pairs if p.code in held]
 
 

@@ -51,7 +51,6 @@ MEMORY_FORMAT = torch.channels_last
 BASELINE_LOSSES = LossConfig(adv=0.0, style=0.0, freq=0.0, cons=0.0, cutmix_prob=0.0)
 
 
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines a training run (what config.json records).
@@ -165,10 +164,9 @@ class TrainResult:
     val_history: list[dict[str, float]]
     model: torch.nn.Module
     seconds: float
+    steps: int                            # the run's length (config.steps)
     best: dict[str, float] | None = None  # {"step", select_on: value} of the BEST checkpoint
     stopped: bool = False                 # ended early: `patience` validations without improvement
-
-    steps: int = 0                        # the run's length (config.steps)
 
     @property
     def finished(self) -> bool:
@@ -215,9 +213,9 @@ def _prepare_run(out: Path, config: TrainConfig, data: dict, *, resume: bool) ->
     def fixed(rec: dict) -> dict:
         return {**rec, "train": {k: v for k, v in {**defaults, **rec.get("train", {})}.items() if k not in free}}
 
-    if fixed(old) != fixed(record):
-        changed = sorted(k for k in set(old.get("train", {})) | set(record["train"])
-                         if k not in free and fixed(old)["train"].get(k) != fixed(record)["train"].get(k))
+    was, now = fixed(old), fixed(record)
+    if was != now:
+        changed = sorted(k for k in set(was["train"]) | set(now["train"]) if was["train"].get(k) != now["train"].get(k))
         what = f"settings {changed}" if changed else "training data"
         raise RunConflict(f"{out}: holds a different run (its {what} differ); choose another --out")
     ckpt = checkpoint.find(out)
@@ -416,9 +414,10 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
                 views = [augment(s, m, generator=gens["augment"])
                          for s, m in dataset.draw(config.batch, generator=gens["data"])]
                 x, y = torch.stack([v[0] for v in views]), torch.stack([v[1] for v in views])
+            factor = config.lr_factor(step)
             for opt, lr in ((opt_g, config.lr_g), (opt_d, config.lr_d)):
                 for group in opt.param_groups if opt is not None else ():
-                    group["lr"] = lr * config.lr_factor(step)
+                    group["lr"] = lr * factor
             sharp = config.sharpening(step)
             d_now = D if sharp and D is not None and step % config.d_every == 0 else None
             losses = config.losses if sharp else l1_only
