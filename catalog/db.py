@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -59,8 +60,14 @@ def default_store_dir(url: str) -> Path:
 
 
 def shown(url: str) -> str:
-    """The URL as it may be printed (password hidden)."""
-    return make_url(url).render_as_string(hide_password=True)
+    """The URL as it may be printed or logged: the password hidden (`postgresql://user:***@host/db`).
+
+    Every message, table and report that names a catalog's URL goes through here; a URL that
+    SQLAlchemy cannot parse is masked by pattern (whatever sits between `user:` and `@`)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # ArgumentError and friends: not a URL SQLAlchemy reads, mask it anyway
+        return re.sub(r"(://[^/@:]*:).*@", r"\1***@", str(url))  # to the last "@": hides more, never less
 
 
 def _sqlite_on_connect(dbapi_connection: Any, _record: Any) -> None:

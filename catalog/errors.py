@@ -29,3 +29,9 @@ class StoreCorrupt(CatalogError):
 
 class CatalogUnavailable(CatalogError):
     """The database cannot be opened or reached (bad path, permissions, server down)."""
+
+
+class BadName(CatalogError):
+    """A code, family or campaign name outside the allowed set (catalog.names), or a path it would escape."""
+
+    exit_code = 2

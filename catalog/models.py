@@ -9,7 +9,6 @@ mutation is not tracked).
 
 from __future__ import annotations
 
-import re
 from datetime import datetime, timezone
 from typing import Any
 
@@ -18,6 +17,7 @@ from sqlalchemy import (JSON, Boolean, CheckConstraint, DateTime, Float, Foreign
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 from catalog.errors import CatalogConflict, UnknownFamily
+from catalog.names import check_family, check_group
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -41,7 +41,6 @@ ROUND_STATES = ("training", "scoring", "selecting", "awaiting_labels", "done", "
 SELECTION_STATUSES = ("requested", "measured", "skipped")
 
 SHA256 = String(64)
-SLUG = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
 def utcnow() -> datetime:
@@ -307,12 +306,11 @@ def get_family(session: Session, name: str) -> Family:
 def add_family(session: Session, name: str, group: str) -> Family:
     """Add a family (or return it if it already exists with this group).
 
-    Names and groups are lower-case slugs (`french_terry`, `knit`); CatalogConflict if the
-    family exists in another group.
+    Names and groups are lower-case slugs (`french_terry`, `knit`; catalog.names): BadName if
+    not; CatalogConflict if the family exists in another group.
     """
-    for what, value in (("family name", name), ("group", group)):
-        if not SLUG.match(value):
-            raise CatalogConflict(f"{what} {value!r} is not a lower-case slug (letters, digits, _)")
+    check_family(name)
+    check_group(group)
     family = session.scalar(select(Family).where(Family.name == name))
     if family is not None:
         if family.group != group:

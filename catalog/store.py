@@ -3,6 +3,8 @@
 Layout: `root/ab/cdef…` (first two hex digits, then the other 62).  A write goes to a temp
 file under `root/.tmp/` (same filesystem), is fsync'ed, made read-only, then linked into its
 final name; if that name exists the bytes are already stored and the write is a no-op.
+Read-only means the read bits an ordinary open() would give (0444 & ~umask), so the store is
+as readable as the rest of a run (`umat_al.io.atomic` follows the same rule).
 Files are streamed in 1 MiB chunks, so a scan of hundreds of MB never sits in memory.
 
 Staging (`stage_file` / `stage_bytes`, then `publish` or `discard`) is the two-step form that
@@ -15,7 +17,8 @@ import hashlib
 import io
 import os
 import re
-import tempfile
+import secrets
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator
@@ -46,6 +49,16 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _new_temp(folder: Path) -> tuple[int, Path]:
+    """A new file in `folder`, open for writing, with open()'s mode (0666 & ~umask), not mkstemp's 0600."""
+    while True:
+        temp = folder / f"put-{secrets.token_hex(8)}"
+        try:
+            return os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666), temp
+        except FileExistsError:
+            continue
 
 
 class Store:
@@ -158,8 +171,7 @@ class Store:
     def _stage(self, src: BinaryIO) -> Staged:
         tmp_dir = self.root / TEMP_DIR
         tmp_dir.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(dir=tmp_dir, prefix="put-")
-        temp = Path(name)
+        fd, temp = _new_temp(tmp_dir)
         try:
             digest = hashlib.sha256()
             with os.fdopen(fd, "wb") as out:
@@ -168,7 +180,7 @@ class Store:
                     out.write(chunk)
                 out.flush()
                 os.fsync(out.fileno())
-            os.chmod(temp, 0o444)
+            os.chmod(temp, stat.S_IMODE(temp.stat().st_mode) & 0o444)  # read-only, as readable as umask allows
         except BaseException:
             temp.unlink(missing_ok=True)
             raise

@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 from catalog.db import Catalog
 from catalog.errors import CatalogConflict
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
+from catalog.names import check_campaign_name
 from pipelines.recipe import check_settings
 from umat_al.errors import UmatError
 from umat_al.strategies import get_strategy
@@ -81,9 +82,7 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
     """Add a campaign; every setting is checked first (nothing is written on an error)."""
     from umat_al.model import PRESETS
 
-    name = name.strip()
-    if not name or "/" in name or name.startswith("."):
-        raise UmatError(f"campaign name {name!r}: give a non-empty name without '/' (it names a folder)")
+    name = check_campaign_name(name.strip())  # it names the campaign's folder under the runs directory
     get_strategy(strategy)
     budgets = check_budgets(budgets)
     if preset not in PRESETS:

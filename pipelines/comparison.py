@@ -23,16 +23,18 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from catalog.db import Catalog
+from catalog.db import Catalog, shown
 from catalog.models import Campaign, Material, Round, Selection
+from catalog.names import safe_child
 from pipelines import plots
-from pipelines.report import dump_json, fmt, render, write_atomic
+from pipelines.report import dump_json, fmt, render
 from pipelines.rounds import COLD_START
 from pipelines.seed_stats import (bootstrap_mean, excludes_zero, finite, match_share, over_seeds,
                                   paired_differences, t_interval)
 from pipelines.shared_models import reused
 from pipelines.workspace import round_dir, runs_dir
 from umat_al.errors import UmatError
+from umat_al.io import atomic_bytes
 
 METHOD, BASELINE, DIVERSE = "sigma_brdf", "random", "sigma_brdf_diverse"
 #: The metrics a strategy is judged on (pearson_sigma_lbrdf describes the model, not the picks).
@@ -112,7 +114,7 @@ def read_runs(cat: Catalog, units: list[Unit]) -> tuple[dict[str, dict], dict[st
         for unit in units:
             camp = s.scalar(select(Campaign).where(Campaign.name == unit.campaign))
             if camp is None:
-                raise UmatError(f"{cat.url}: no campaign {unit.campaign!r} for this experiment")
+                raise UmatError(f"{shown(cat.url)}: no campaign {unit.campaign!r} for this experiment")
             rounds = list(s.scalars(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index)))
             pts = [{"seed": unit.seed, "campaign": camp.name, **_point(cat, camp, r)} for r in rounds if r.metrics]
             facts[camp.name] = _facts(s, unit, camp, rounds, pts)
@@ -272,7 +274,7 @@ def experiment_data(cat: Catalog, name: str, units: list[Unit]) -> dict[str, Any
     with cat.session() as s:
         n_pool = len(list(s.scalars(select(Material.id).where(Material.split == "pool"))))
         n_test = len(list(s.scalars(select(Material.id).where(Material.split == "test"))))
-    return assemble(name, cat.url, facts, runs, pool=n_pool, test=n_test,
+    return assemble(name, shown(cat.url), facts, runs, pool=n_pool, test=n_test,
                     seeds=sorted({u.seed for u in units}), shared=reused(cat, list(facts)))
 
 
@@ -356,10 +358,11 @@ def render_html(data: dict[str, Any], figure: str | None) -> str:
 def write_report(cat: Catalog, name: str, units: list[Unit]) -> tuple[Path, dict[str, Any]]:
     """experiment_report.html + .json in runs_dir(cat)/experiment-<name>/: (the HTML's path, the data)."""
     data = experiment_data(cat, name, units)
-    folder = runs_dir(cat) / f"experiment-{name}"
+    folder = safe_child(runs_dir(cat), f"experiment-{name}")
     figure = plots.budget_curves(data["series"], metrics=tuple(plots.METRICS),
                                  highlight=METHOD if METHOD in data["series"] else None) \
         if any(data["series"].values()) else None
-    write_atomic(folder / "experiment_report.json", dump_json(data))
-    write_atomic(folder / "experiment_report.html", render_html(data, figure).encode())
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_bytes(folder / "experiment_report.json", dump_json(data), fsync=True)
+    atomic_bytes(folder / "experiment_report.html", render_html(data, figure).encode(), fsync=True)
     return folder / "experiment_report.html", data

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import shlex
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from umat_al.io import atomic_bytes
 
 
 def sh(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -51,10 +54,11 @@ def main(argv: list[str] | None = None) -> int:
         print("the library is too small for a test split (~10% per family): use --n 140 or more")
         return 1
     test_manifest = lib / "test_split.csv"
-    with open(test_manifest, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        w.writerows(rows)
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=list(rows[0].keys()))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_bytes(test_manifest, text.getvalue().encode())
     sh("import", "measurements", "--manifest", str(test_manifest), "--instrument", "simulated", "--db", db)
     sh("status", "--db", db)
 

@@ -36,7 +36,9 @@ from typing import Any
 
 from sqlalchemy import select
 
-from catalog.db import Catalog, init_catalog
+from catalog.db import Catalog, init_catalog, shown
+from catalog.errors import BadName
+from catalog.names import check_campaign_name
 from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
 from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign
@@ -51,6 +53,8 @@ Log = Callable[[str], None]
 BASELINE = "random"
 #: The key of Campaign.settings that says which experiment (name, seeds) a campaign belongs to.
 EXPERIMENT_KEY = "experiment"
+#: The environment variable that gives a worker process its catalog's URL.
+WORKER_DB = "UMAT_AL_EXPERIMENT_DB"
 
 
 class ExperimentMismatch(UmatError):
@@ -136,7 +140,7 @@ class ExperimentResult:
 
     html: Path
     json: Path
-    url: str
+    url: str  # the catalog's, as it may be shown (password hidden)
     finished: bool
     beats_random: dict[str, Any] | None
 
@@ -160,6 +164,13 @@ def _check(config: ExperimentConfig) -> None:
         get_strategy(name)  # UnknownStrategy lists the known ones
     check_budgets(config.budgets)
     check_seeds(list(config.seeds) if config.seeds is not None else [config.seed])
+    try:  # the name makes its campaigns' names and folders, and the default ./experiment-NAME.db
+        check_campaign_name(config.experiment, "experiment name")
+        for unit in config.all_units():
+            check_campaign_name(unit.campaign)
+    except BadName as e:
+        raise BadName(f"{e}" + ("" if config.name else "; the name is the library folder's: pass --name NAME")) \
+            from None
 
 
 def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
@@ -173,7 +184,7 @@ def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
         measured = set(s.scalars(select(Material.code).join(Measurement)))
     strangers = sorted(set(mats) - set(rows))
     if strangers:
-        raise ExperimentMismatch(f"{cat.url}: the catalog holds {len(strangers)} material(s) that are not in "
+        raise ExperimentMismatch(f"{shown(cat.url)}: the catalog holds {len(strangers)} material(s) that are not in "
                                  f"{manifest} (e.g. {', '.join(strangers[:5])}); run the experiment on its own "
                                  f"catalog (--db experiment.db)")
     test = sorted(c for c, split in mats.items() if split == "test")
@@ -347,7 +358,7 @@ def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None, jobs:
         if not report:
             return None
         html, data = write_report(cat, config.experiment, units)
-        return ExperimentResult(html=html, json=html.with_suffix(".json"), url=cat.url,
+        return ExperimentResult(html=html, json=html.with_suffix(".json"), url=shown(cat.url),
                                 finished=all(_finished(cat, u.campaign) for u in units),
                                 beats_random=data["beats_random"])
     finally:
@@ -378,10 +389,12 @@ def _label(unit: Unit, config: ExperimentConfig) -> str:
 def _workers(config: ExperimentConfig, url: str, units: list[Unit], jobs: int, *, log: Log) -> None:
     """Drive `units` in `jobs` worker processes (`python -m pipelines.experiment CONFIG`)."""
     groups = deal(units, jobs)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # cores are shared out by processes, not threads
+    # cores are shared out by processes, not threads; the URL goes by the environment, not the
+    # command line, which every user of the machine can read (`ps`) with its password
+    env = {**os.environ, "OMP_NUM_THREADS": "1", WORKER_DB: url}
     procs = []
     for group in groups:
-        worker = {**asdict(config), "library": str(config.library), "db": url,
+        worker = {**asdict(config), "library": str(config.library), "db": None,
                   "units": [[u.strategy, u.seed] for u in group]}
         log(f"worker {len(procs) + 1} of {len(groups)}: {', '.join(_label(u, config) for u in group)}")
         procs.append((group, subprocess.Popen([sys.executable, "-m", "pipelines.experiment", json.dumps(worker)],
@@ -400,7 +413,7 @@ def _worker(argv: list[str]) -> int:
 
     console = Console(stderr=True)
     fields = json.loads(argv[0])
-    config = ExperimentConfig(**{**fields, "library": Path(fields["library"])})
+    config = ExperimentConfig(**{**fields, "library": Path(fields["library"]), "db": os.environ[WORKER_DB]})
     try:
         run_experiment(config, log=lambda line: console.print(line, highlight=False, soft_wrap=True), report=False)
     except UmatError as e:

@@ -3,7 +3,8 @@
 A batch is validated whole before anything is written: every file is read and checked by
 `umat_al.io`, every manifest row and family is checked against the catalog.  If anything is
 rejected, nothing is written and `ImportRejected` carries the full list (file or row, reason),
-so a curator fixes everything in one go.  Otherwise all rows and files go in through one
+so a curator fixes everything in one go.  Codes and family names must follow `catalog.names`
+(they become file names).  Otherwise all rows and files go in through one
 `Catalog.transaction`, and re-running the same import adds nothing.
 """
 
@@ -21,6 +22,7 @@ from sqlalchemy.exc import IntegrityError
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Selection
 from catalog.models import Scan as ScanRow
+from catalog.names import name_problem
 from catalog.splits import assign_splits
 from catalog.store import sha256_file
 from umat_al import io
@@ -42,9 +44,16 @@ class ImportRejected(UmatError):
     def __init__(self, kind: str, rejected: list[tuple[str, str]]):
         self.rejected = rejected
         # io errors already start with the file's name; do not say it twice
-        lines = "\n".join(f"  {why}" if why.startswith(where) else f"  {where}: {why}" for where, why in rejected)
+        lines = "\n".join(_printable(f"  {why}" if why.startswith(where) else f"  {where}: {why}")
+                          for where, why in rejected)
         super().__init__(f"{len(rejected)} of the {kind} rejected; nothing was imported "
                          f"(the catalog and store are unchanged):\n{lines}")
+
+
+def _printable(line: str) -> str:
+    """`line` with control characters escaped (`\\n`, `\\t`, `\\x1b`): one problem, one line,
+    whatever a file's name holds."""
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in line)
 
 
 @dataclass
@@ -131,15 +140,24 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
 
 def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes: set[str],
              rejected: list) -> list[_Item]:
-    """The manifest's rows (only those whose file is among `paths`, if any), or the files given."""
+    """The manifest's rows (only those whose file is among `paths`, if any), or the files given;
+    an item whose code breaks the naming rule (catalog.names) is rejected."""
     files = _expand([Path(p) for p in paths], suffixes, rejected)
     if manifest is None:
-        return [_Item(_stem_code(f), f, str(f)) for f in files]
-    items = read_manifest(Path(manifest), column=column, rejected=rejected)
-    if paths:
-        wanted = {f.resolve() for f in files}
-        items = [it for it in items if it.path.resolve() in wanted]
-    return items
+        items = [_Item(_stem_code(f), f, str(f)) for f in files]
+    else:
+        items = read_manifest(Path(manifest), column=column, rejected=rejected)
+        if paths:
+            wanted = {f.resolve() for f in files}
+            items = [it for it in items if it.path.resolve() in wanted]
+    named = []
+    for it in items:
+        problem = name_problem(it.code, "code")
+        if problem:
+            rejected.append((it.where, problem))
+        else:
+            named.append(it)
+    return named
 
 
 def _check_duplicates(items: list[_Item], rejected: list) -> list[_Item]:
@@ -180,8 +198,9 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
     checked: list[tuple[_Item, io.Scan, str]] = []
     for it in items:
         if it.family not in families:
-            rejected.append((it.where, f"unknown family {it.family!r} (known: {', '.join(sorted(families))}; "
-                                       f"add one with `umat-al family add`)"))
+            rejected.append((it.where, name_problem(it.family or "", "family", slug=True) or
+                             f"unknown family {it.family!r} (known: {', '.join(sorted(families))}; "
+                             f"add one with `umat-al family add`)"))
             continue
         mid, fam = existing.get(it.code, (None, None))
         if fam is not None and fam != it.family:
@@ -220,8 +239,7 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
                 s.add(mat)
                 mats[it.code] = mat
                 new_materials.append(mat)
-            stored = tx.put_file(it.path)
-            assert stored == sha, f"{it.path} changed while importing"
+            _check_unchanged(it.path, "scans", tx.put_file(it.path), {sha})
             h, w = scan.size
             s.add(ScanRow(material=mat, sha256=sha, filename=it.path.name, width=w, height=h,
                           channels=scan.channels, bit_depth=scan.bit_depth,
@@ -314,7 +332,7 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
                 summary.present.append(it.code)
             else:
                 for f in files:
-                    tx.put_file(f)
+                    _check_unchanged(f, "measurements", tx.put_file(f), set(hashes))
                 h, w = stack.size
                 s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
                                   specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
@@ -334,6 +352,15 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
             elif campaigns and not present and mats[it.code][1] == "pool":
                 summary.not_requested.append(it.code)
     return summary
+
+
+def _check_unchanged(path: Path, kind: str, stored: str, checked: set[str]) -> None:
+    """ImportRejected (the transaction then stores nothing) if the bytes stored from `path` are not
+    the bytes that were checked: another program wrote to the file during the import."""
+    if stored not in checked:
+        raise ImportRejected(kind, [(str(path), f"the file changed while it was being imported (sha256 "
+                                                f"{stored[:12]}… is not what was checked); import it again "
+                                                f"once nothing is writing to it")])
 
 
 def _map_hashes(files: Iterable[Path]) -> tuple[str, str, str]:

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import statistics
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -25,14 +23,16 @@ from typing import Any
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from sqlalchemy import func, select
 
-from catalog.db import Catalog
+from catalog.db import Catalog, shown
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
+from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import get_campaign, pool
 from pipelines.evaluation import SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
 from pipelines.rounds import COLD_START, next_budget
 from pipelines.workspace import round_dir
 from umat_al.errors import UmatError
+from umat_al.io import atomic_bytes
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -68,7 +68,7 @@ def fmt_pct_change(change: float | None) -> str:
     return text.replace("-", "−")
 
 
-# --- writing files -----------------------------------------------------------------------------
+# --- rendering ---------------------------------------------------------------------------------
 
 def fmt_when(iso: str | None) -> str:
     """An ISO timestamp as a lab manager reads it: "2026-12-12 13:00 UTC" (the JSON keeps ISO)."""
@@ -79,21 +79,6 @@ def fmt_when(iso: str | None) -> str:
     t = datetime.fromisoformat(iso)
     t = t.astimezone(timezone.utc) if t.tzinfo else t.replace(tzinfo=timezone.utc)
     return f"{t:%Y-%m-%d %H:%M} UTC"
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temp file in the same folder and os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def render(template: str, **context: Any) -> str:
@@ -180,7 +165,7 @@ def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
     picks = []
     for sel, code, family in s.execute(q):
         sc = scores.get(sel.material_id)
-        thumb = thumbs / f"{code}.png"
+        thumb = safe_child(thumbs, f"{code}.png")
         picks.append({"rank": sel.rank, "code": code, "family": family, "score": sel.score,
                       "reason": sel.reason, "status": sel.status, "status_reason": sel.status_reason,
                       "sigma_brdf": sc.sigma_brdf if sc else None,
@@ -248,7 +233,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
     with cat.session() as s:
         rnd = s.get(Round, round_id)
         if rnd is None:
-            raise ReportUnavailable(f"no round with id {round_id} in {cat.url}")
+            raise ReportUnavailable(f"no round with id {round_id} in {shown(cat.url)}")
         camp = rnd.campaign
         folder = round_dir(cat, camp.name, rnd.index)
         metrics = dict(rnd.metrics or {})
@@ -338,8 +323,9 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
     folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
     html = render("round_report.html", d=data, fig=_figures(data), thumbs=_thumbs(folder, data["picks"]),
                   metric_labels=plots.METRICS, trivial_names=TRIVIAL_NAMES, skill_names=SKILL_NAMES)
-    write_atomic(folder / "report.json", dump_json(data))
-    write_atomic(folder / "report.html", html.encode())
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_bytes(folder / "report.json", dump_json(data), fsync=True)
+    atomic_bytes(folder / "report.html", html.encode(), fsync=True)
     return folder / "report.html"
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -40,6 +39,7 @@ from pipelines.workspace import model_dir, round_dir
 from umat_al.checkpoint import CHECKPOINTS
 from umat_al.checkpoint import find as find_checkpoint
 from umat_al.errors import BadCheckpoint
+from umat_al.io import publish_dir, stage_dir
 
 REUSED = "experiment.model_reused"
 #: How often a campaign waiting for a sibling's model looks again (seconds).
@@ -234,7 +234,7 @@ def _staged_copy(source: Path, dest: Path) -> Path:
     dest.parent.mkdir(parents=True, exist_ok=True)
     for stale in dest.parent.glob(f".{dest.name}.*.tmp"):
         shutil.rmtree(stale, ignore_errors=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    tmp = stage_dir(dest)
     try:
         shutil.copytree(source, tmp, dirs_exist_ok=True, copy_function=_link_or_copy)
     except BaseException:
@@ -259,7 +259,7 @@ def adopt(cat: Catalog, up: Upcoming, source: Path, siblings: list[str], *, log=
                 lease.fence(tx.session)
                 tx.event(REUSED, f"{up.campaign}/{up.index}", source=str(source), budget=up.budget,
                          n_train=len(up.codes))
-                os.replace(tmp, dest)
+                publish_dir(tmp, dest)
     except leases.CampaignBusy:
         return False
     log(f"{up.campaign}: round {up.index} reuses the model trained at {source} "

@@ -9,6 +9,8 @@
 `runs_dir` is `X.runs/` beside the SQLite file `X.db`, else `./umat-al.runs`; the environment
 variable UMAT_AL_RUNS overrides both.  The store names files by hash without a suffix, so the
 image readers (which go by suffix) get symbolic links `data/scans/{code}.tif` → store file.
+Every name built from a campaign name or a code goes through `catalog.names.safe_child`, so
+none lands outside its folder.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from sqlalchemy.engine import make_url
 
 from catalog.db import Catalog
 from catalog.models import Measurement, Scan
+from catalog.names import safe_child
 from umat_al.errors import UmatError
 
 MODEL = "model"
@@ -40,7 +43,7 @@ def runs_dir(cat: Catalog) -> Path:
 
 
 def round_dir(cat: Catalog, campaign: str, index: int) -> Path:
-    return runs_dir(cat) / campaign / f"round-{index}"
+    return safe_child(runs_dir(cat), campaign) / f"round-{index}"
 
 
 def model_dir(cat: Catalog, campaign: str, index: int) -> Path:
@@ -48,7 +51,7 @@ def model_dir(cat: Catalog, campaign: str, index: int) -> Path:
 
 
 def thumb_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
-    return round_dir(cat, campaign, index) / THUMBS / f"{code}.png"
+    return safe_child(round_dir(cat, campaign, index) / THUMBS, f"{code}.png")
 
 
 def _link(target: Path, link: Path) -> Path:
@@ -73,7 +76,8 @@ def _suffix(filename: str, default: str) -> str:
 
 def link_scan(cat: Catalog, scan: Scan, code: str, folder: Path) -> Path:
     """`folder/scans/{code}{suffix}` → the stored scan file."""
-    return _link(cat.store.path(scan.sha256), folder / "scans" / f"{code}{_suffix(scan.filename, '.tif')}")
+    name = f"{code}{_suffix(scan.filename, '.tif')}"
+    return _link(cat.store.path(scan.sha256), safe_child(folder / "scans", name))
 
 
 def link_measurement(cat: Catalog, m: Measurement, code: str, folder: Path) -> Path:
@@ -82,8 +86,8 @@ def link_measurement(cat: Catalog, m: Measurement, code: str, folder: Path) -> P
     suffix = _suffix(m.filename, ".exr")
     hashes = (m.normals_sha256, m.roughness_sha256, m.specular_sha256)
     if len(set(hashes)) == 1:
-        return _link(cat.store.path(hashes[0]), maps / f"{code}{'.exr' if suffix == '.exr' else suffix}")
-    links = [_link(cat.store.path(sha), maps / f"{code}_{name}{suffix}")
+        return _link(cat.store.path(hashes[0]), safe_child(maps, f"{code}{suffix}"))
+    links = [_link(cat.store.path(sha), safe_child(maps, f"{code}_{name}{suffix}"))
              for sha, name in zip(hashes, ("normal", "roughness", "specular"))]
     return links[0]
 

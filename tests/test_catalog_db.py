@@ -14,7 +14,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 
 from catalog.db import Catalog, default_store_dir, resolve_url
-from catalog.errors import CatalogConflict, UnknownFamily
+from catalog.errors import BadName, CatalogConflict, UnknownFamily
 from catalog.models import (FAMILIES, Base, Campaign, Checkpoint, Event, Family, Material, Round,
                             Scan, add_family, get_family)
 
@@ -116,8 +116,12 @@ def test_add_family_adds_once_and_refuses_a_conflict(catalog):
         assert add_family(s, "boucle", "woven").id == boucle.id
         with pytest.raises(CatalogConflict, match="boucle.*woven.*knit"):
             add_family(s, "boucle", "knit")
-        with pytest.raises(CatalogConflict, match="slug"):
+        with pytest.raises(BadName, match="family 'Bad Name' contains 'B'.*lower-case"):
             add_family(s, "Bad Name", "woven")
+        with pytest.raises(BadName, match="is 65 characters long, the most is 64"):
+            add_family(s, "f" * 65, "woven")  # families.name is String(64)
+        with pytest.raises(BadName, match="group 'woven fabric' contains a space"):
+            add_family(s, "denim", "woven fabric")
     with catalog.session() as s:
         assert get_family(s, "boucle").group == "woven"
         assert s.scalar(select(func.count()).select_from(Family)) == 15

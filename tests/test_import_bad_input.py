@@ -230,11 +230,83 @@ def measurement_missing_sibling(lib, rows):
     return ["measurements", str(written[0])], "specular"
 
 
+# Codes, families: they become file names (catalog.names), so only a safe set is taken.
+TRAVERSAL = "../../../../../outside/pwned"
+
+
+def _bad_code(lib, rows, code, name):
+    bad = [dict(rows[8]), dict(rows[9], code=code)]
+    return ["scans", "--manifest", str(write_manifest(lib / name, bad))]
+
+
+def manifest_code_traversal(lib, rows):
+    return _bad_code(lib, rows, TRAVERSAL, "pwned.csv"), ("pwned.csv:3", repr(TRAVERSAL), "contains '/'")
+
+
+def manifest_code_tab(lib, rows):
+    return _bad_code(lib, rows, "ab\tcd", "tab.csv"), ("tab.csv:3", "'ab\\tcd'", "control character")
+
+
+def manifest_code_newline(lib, rows):
+    return _bad_code(lib, rows, "ab\ncd", "newline.csv"), ("newline.csv:3", "'ab\\ncd'", "control character")
+
+
+def manifest_code_control(lib, rows):
+    return _bad_code(lib, rows, "ab\x1b[31mcd", "esc.csv"), ("esc.csv:3", "\\x1b", "control character")
+
+
+def manifest_code_too_long(lib, rows):
+    # accepted by SQLite's String(200) column without complaint, a traceback on PostgreSQL
+    return _bad_code(lib, rows, "c" * 300, "long.csv"), ("long.csv:3", "'" + "c" * 40, "300 characters")
+
+
+def manifest_code_option_like(lib, rows):
+    return _bad_code(lib, rows, "-rf", "dash.csv"), ("dash.csv:3", "'-rf'", "starts with '-'")
+
+
+def manifest_code_dot_dot(lib, rows):
+    return _bad_code(lib, rows, "..", "dots.csv"), ("dots.csv:3", "'..'", "starts with '.'")
+
+
+def manifest_code_markup(lib, rows):  # shown as it is, not as rich markup
+    return _bad_code(lib, rows, "[bold]x y", "markup.csv"), ("markup.csv:3", "'[bold]x y'", "contains '['")
+
+
+def manifest_family_traversal(lib, rows):
+    bad = [dict(rows[8], family="../plain")]
+    return ["scans", "--manifest", str(write_manifest(lib / "famdir.csv", bad))], ("famdir.csv:2", "'../plain'")
+
+
+def scan_file_name_with_space(lib, rows):
+    p = lib / "scans" / "S 01.tif"
+    shutil.copy(lib / rows[8]["scan"], p)
+    return ["scans", str(p), "--family", rows[8]["family"]], ("S 01.tif", "'S 01'", "a space")
+
+
+def scan_family_option_bad(lib, rows):
+    return ["scans", str(lib / rows[8]["scan"]), "--family", "pl/ain"], ("'pl/ain'", "contains '/'")
+
+
+def measurement_manifest_code_traversal(lib, rows):
+    p = write_manifest(lib / "mpwned.csv", [dict(rows[0], code=TRAVERSAL)], fields=("code", "maps"))
+    return ["measurements", "--manifest", str(p)], ("mpwned.csv:2", repr(TRAVERSAL))
+
+
+def measurement_file_code_too_long(lib, rows):
+    p = lib / "maps" / f"{'m' * 130}.exr"
+    shutil.copy(lib / rows[0]["maps"], p)
+    return ["measurements", str(p)], ("130 characters", "the most is 128")
+
+
 CASES = [scan_garbage, scan_truncated, scan_missing, scan_empty, scan_grayscale, scan_nan_exr, scan_unknown_family,
          scan_good_and_bad_mixed, manifest_missing_column, manifest_empty_code, manifest_path_escapes,
          manifest_not_text, symlink_escapes_folder, duplicate_code_in_batch, existing_code_other_content,
          existing_code_other_family, measurement_unknown_code, measurement_size_mismatch, measurement_not_unit,
-         measurement_out_of_range, measurement_missing_channel, measurement_missing_sibling]
+         measurement_out_of_range, measurement_missing_channel, measurement_missing_sibling,
+         manifest_code_traversal, manifest_code_tab, manifest_code_newline, manifest_code_control,
+         manifest_code_too_long, manifest_code_option_like, manifest_code_dot_dot, manifest_code_markup,
+         manifest_family_traversal, scan_file_name_with_space, scan_family_option_bad,
+         measurement_manifest_code_traversal, measurement_file_code_too_long]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.__name__ for c in CASES])
@@ -245,7 +317,8 @@ def test_bad_input_changes_nothing(lab, case):
     r = runner.invoke(app, ["import", *args, "--db", str(db)])
     assert r.exit_code != 0, r.output
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)  # no crash
-    assert must_name in r.output, r.output
+    for text in [must_name] if isinstance(must_name, str) else must_name:
+        assert text in r.output, (text, r.output)
     assert "Traceback" not in r.output
     assert snapshot(db) == before
 

@@ -11,24 +11,25 @@ Layout of a run directory::
                                state.pt, meta.json        (no discriminator, an empty state)
     RUN/checkpoints/BEST                                  name of the best-* dir
 
-A checkpoint is assembled in a hidden temp directory and renamed into place (`os.replace`),
-then LATEST is replaced the same way, so a kill at any moment leaves either the previous
-checkpoint or the new one, never half of one.  Loading verifies the sha256 of each file.
+A checkpoint is assembled in a hidden temp directory and renamed into place, then LATEST is
+replaced the same way (`umat_al.io.atomic_dir`, `atomic_bytes`, fsync'ed), so a kill at any
+moment leaves either the previous checkpoint or the new one, never half of one; files and folders
+get the umask's permissions like the rest of a run.  Loading verifies the sha256 of each file.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from umat_al import io
 from umat_al.errors import BadCheckpoint
 
 CHECKPOINTS = "checkpoints"
@@ -61,34 +62,14 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _json(obj: Any) -> bytes:
+    """JSON as the run's files hold it (sorted keys, one-space indent; paths and such as str)."""
+    return json.dumps(obj, indent=1, sort_keys=True, default=str).encode()
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON to a temp file beside `path`, fsync, then rename over `path`."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True, default=str)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a run is shared like any file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    """Write JSON over `path` atomically and durably (`umat_al.io.atomic_bytes` with fsync)."""
+    io.atomic_bytes(path, _json(obj), fsync=True)
 
 
 def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
@@ -104,30 +85,20 @@ def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     name = f"{'best' if best else 'step'}-{step:07d}"
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=root))
-    try:
+    final = root / name
+    with io.atomic_dir(final, fsync=True) as tmp:
         files = {GENERATOR_FILE: generator}
         if discriminator is not None:
             files[DISCRIMINATOR_FILE] = discriminator
-        for fname, module in files.items():
+        for fname, module in files.items():  # through io.atomic for its mode: safetensors makes 0600 files
             tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
-            save_file(tensors, str(tmp / fname))
-        torch.save(state, tmp / STATE_FILE)
+            io.atomic(tmp / fname, partial(save_file, tensors))
+        io.atomic(tmp / STATE_FILE, partial(torch.save, state))
         digests = {f: sha256_file(tmp / f) for f in [*files, STATE_FILE]}
         full_meta = {**meta, "step": step, "sha256": digests}
-        write_json_atomic(tmp / META_FILE, full_meta)
-        for f in digests:
-            with open(tmp / f, "rb") as fh:
-                os.fsync(fh.fileno())
-        os.chmod(tmp, 0o777 & ~_umask())
-        _fsync_dir(tmp)
-        final = root / name
+        io.atomic_bytes(tmp / META_FILE, _json(full_meta))
         if final.exists():  # a step redone after resuming from an older checkpoint
             shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     _write_pointer(root, BEST if best else LATEST, name)
     _prune(root, keep=1 if best else keep, current=name, prefix="best" if best else "step")
     return Checkpoint(final, step, full_meta)
@@ -139,28 +110,15 @@ def adopt(run_dir: str | Path, ckpt: Checkpoint) -> Checkpoint:
     root.mkdir(parents=True, exist_ok=True)
     final = root / ckpt.path.name
     if not final.exists():
-        tmp = Path(tempfile.mkdtemp(prefix=f".{ckpt.path.name}.", suffix=".tmp", dir=root))
-        try:
+        with io.atomic_dir(final, fsync=True) as tmp:
             shutil.copytree(ckpt.path, tmp, dirs_exist_ok=True)
-            _fsync_dir(tmp)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
     _write_pointer(root, LATEST, final.name)
     return Checkpoint(final, ckpt.step, ckpt.meta)
 
 
 def _write_pointer(root: Path, pointer: str, name: str) -> None:
     """Atomically make the file `pointer` (LATEST or BEST) name the checkpoint dir `name`."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{pointer}.", suffix=".tmp", dir=root)
-    with os.fdopen(fd, "w") as f:
-        f.write(name + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.chmod(tmp, 0o666 & ~_umask())
-    os.replace(tmp, root / pointer)
-    _fsync_dir(root)
+    io.atomic_bytes(root / pointer, f"{name}\n".encode(), fsync=True)
 
 
 def _prune(root: Path, *, keep: int, current: str, prefix: str = "step") -> None:

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from umat_al.errors import UmatError
+from umat_al.io import atomic
 
 
 @dataclass
@@ -223,23 +224,12 @@ def _scaled(sigma: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _write_exr(path, channels: dict[str, np.ndarray]) -> None:
-    import os
-    import tempfile
-    from pathlib import Path
-
+    """A float32 EXR of named single-channel planes (the σ maps), written atomically."""
     import OpenEXR
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".exr")
-    os.close(fd)
-    try:
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        OpenEXR.File(header, {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}).write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    planes = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
+    atomic(path, lambda tmp: OpenEXR.File(header, planes).write(tmp))
 
 
 def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int = 20, tile: int = 512,

@@ -1,7 +1,9 @@
-"""Image files in and out: scans (RGB) and previews (OpenImageIO), and the OIIO plumbing `mapio` shares.
+"""Image files in and out: scans (RGB) and previews (OpenImageIO), the OIIO plumbing `mapio` shares,
+and the atomic writer that every file the product writes goes through.
 
 Arrays are channel first, float32: a scan's `rgb` is (3,H,W) LINEAR RGB in [0,1] whatever the file
-held.  Every write goes to a temp file in the target's directory, then `os.replace`.
+held.  Every file the product writes goes through `atomic` (or `atomic_dir` for a folder): a
+temp name in the target's folder, then `os.replace`, with the mode an ordinary open() gives.
 
 Colour rule (how the file's numbers become linear light):
 
@@ -35,6 +37,7 @@ Map stacks on disk are `umat_al.mapio`.
 from __future__ import annotations
 
 import os
+import shutil
 import struct
 import tempfile
 from contextlib import contextmanager
@@ -294,30 +297,118 @@ def quantise(arr: np.ndarray, bits: int, fmt: str) -> np.ndarray:
     return np.round(hwc * top).astype(np.uint8 if bits == 8 else np.uint16)
 
 
-@lru_cache(maxsize=1)
-def _file_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+# -- atomic files: the one writer of every file the product makes --------------------------------
 
-
-def atomic(path: Path, write: Callable[[str], None]) -> Path:
-    """Call write(temp_name) for a temp file beside `path`, then rename it over `path`."""
-    if not path.parent.is_dir():
-        raise UnwritableImage(f"{path}: directory {path.parent} does not exist")
+def _umask() -> int:
+    """The process's umask, read from /proc where Linux has it (setting it back is not thread-safe)."""
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    except OSError as e:
-        raise UnwritableImage(f"{path}: cannot create a file in {path.parent} ({e.strerror})") from None
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o777)  # a thread creating a file meanwhile gets too few permissions, never too many
+    os.umask(mask)
+    return mask
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(path: Path) -> None:
+    """fsync a file, or every file and folder under a folder (the folders after what they hold)."""
+    if path.is_dir():
+        for folder, _, names in os.walk(path, topdown=False):
+            for name in names:
+                if not os.path.islink(os.path.join(folder, name)):
+                    _fsync(Path(folder, name))
+            _fsync(Path(folder))
+    else:
+        _fsync(path)
+
+
+def _publish(tmp: Path, path: Path, mode: int, *, fsync: bool) -> None:
+    """Give `tmp` the umask's share of `mode`, rename it to `path`; with fsync, durably."""
+    os.chmod(tmp, mode & ~_umask())
+    if fsync:
+        _fsync_tree(tmp)
+    os.replace(tmp, path)
+    if fsync:
+        _fsync(path.parent)
+
+
+def atomic(path: str | os.PathLike, write: Callable[[str], None], *, fsync: bool = False) -> Path:
+    """Make `path` by `write(temp_name)`: a temp file in the same folder, then renamed into place.
+
+    A reader sees the old file or the whole new one, never part of one, and any error removes the
+    temp file and leaves `path` as it was.  The file gets the mode an ordinary open() gives a new
+    file, 0666 & ~umask (not mkstemp's 0600), so whoever may read the rest of a run may read it.
+    With `fsync`, the bytes are on disk before the rename, and the rename when this returns.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         write(tmp)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
+        _publish(Path(tmp), path, 0o666, fsync=fsync)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_bytes(path: str | os.PathLike, data: bytes, *, fsync: bool = False) -> Path:
+    """`atomic` for bytes already in memory (JSON, HTML, CSV, a pointer file)."""
+    return atomic(path, lambda tmp: Path(tmp).write_bytes(data), fsync=fsync)
+
+
+def stage_dir(path: str | os.PathLike) -> Path:
+    """A new, empty temp folder beside `path`, to fill and then hand to `publish_dir`."""
+    path = Path(path)
+    return Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+
+
+def publish_dir(tmp: Path, path: str | os.PathLike, *, fsync: bool = False) -> Path:
+    """Rename the filled folder `tmp` (from `stage_dir`) to `path`, with mkdir's mode (0777 & ~umask).
+
+    `path` must not exist, or be empty.  With `fsync`, everything under `tmp` is on disk before the
+    rename, and the rename when this returns.
+    """
+    _publish(tmp, Path(path), 0o777, fsync=fsync)
+    return Path(path)
+
+
+@contextmanager
+def atomic_dir(path: str | os.PathLike, *, fsync: bool = False) -> Iterator[Path]:
+    """A folder filled under a temp name (yielded) that becomes `path` when the block succeeds.
+
+    For a folder whose files only make sense together (a checkpoint); if the block raises, the
+    temp folder is removed and `path` is untouched.  The folder gets mkdir's mode; write the files
+    in it with `atomic` too where a library picks its own mode (safetensors makes 0600 files).
+    """
+    tmp = stage_dir(path)
+    try:
+        yield tmp
+        publish_dir(tmp, path, fsync=fsync)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def atomic_image(path: Path, write: Callable[[str], None]) -> Path:
+    """`atomic` for an image file: a missing folder or a refused write is UnwritableImage."""
+    if not path.parent.is_dir():
+        raise UnwritableImage(f"{path}: directory {path.parent} does not exist")
+    try:
+        return atomic(path, write)
+    except OSError as e:
+        raise UnwritableImage(f"{path}: cannot write a file in {path.parent} ({e.strerror or e})") from None
 
 
 def write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -> Path:
@@ -327,7 +418,7 @@ def write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -
             why = (out.geterror() if out is not None else "") or oiio.geterror()
             raise UnwritableImage(f"{path}: could not write {fmt} ({_one_line(why)})")
 
-    return atomic(path, write)
+    return atomic_image(path, write)
 
 
 def oiio_spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:

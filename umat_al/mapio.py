@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from umat_al.errors import BadMaps, UnreadableImage, UnwritableImage
-from umat_al.io import FORMATS, Scan, atomic, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
+from umat_al.io import FORMATS, Scan, atomic_image, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
 from umat_al.maps import CHANNELS, MAP_NAMES, MapStack
 
 _MAP_SUFFIXES = (".png", ".tif", ".tiff")
@@ -122,7 +122,7 @@ def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) 
             except (RuntimeError, ValueError, OSError) as e:
                 raise UnwritableImage(f"{path}: could not write OpenEXR ({e})") from None
 
-        return [atomic(path, write)]
+        return [atomic_image(path, write)]
     fmt = FORMATS[suffix]
     encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
     written = []

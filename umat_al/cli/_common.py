@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from catalog.errors import CatalogError
 from umat_al.errors import UmatError
@@ -28,14 +29,17 @@ JsonOption = Annotated[bool, typer.Option("--json", help="Print JSON for scripts
 
 
 def user_errors(fn):
-    """Turn library errors into one red line on stderr and the error's exit code."""
+    """Turn library errors into one red line on stderr and the error's exit code.
+
+    The message is printed as text, never as rich markup: it quotes file names and codes,
+    and a hostile one (`[bold]…`) must not restyle or hide what is said."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except (UmatError, CatalogError) as e:
-            err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)
             raise typer.Exit(e.exit_code) from None
 
     return wrapper

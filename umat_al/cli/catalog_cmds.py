@@ -29,10 +29,10 @@ def init(db: DbOption = None, store: StoreOption = None) -> None:
 
     Example: umat-al init --db lab.db
     """
-    from catalog.db import init_catalog
+    from catalog.db import init_catalog, shown
 
     cat = init_catalog(db, store)
-    console.print(f"catalog ready: {cat.url}  (store: {cat.store.root})")
+    console.print(f"catalog ready: {shown(cat.url)}  (store: {cat.store.root})")
 
 
 def _progress(total: int, what: str) -> Progress:
@@ -153,7 +153,7 @@ def status(db: DbOption = None, store: StoreOption = None, as_json: JsonOption =
     from dataclasses import asdict
 
     from catalog import queries
-    from catalog.db import open_catalog
+    from catalog.db import open_catalog, shown
 
     cat = open_catalog(db, store)
     with cat.session() as s:
@@ -162,7 +162,7 @@ def status(db: DbOption = None, store: StoreOption = None, as_json: JsonOption =
         console.print_json(json.dumps([asdict(r) for r in rows]))
         return
     cols = ("materials", "pool", "test", "scans", "labeled", "unlabeled")
-    table = Table("family", "group", *cols, title=f"catalog {cat.url}")
+    table = Table("family", "group", *cols, title=f"catalog {shown(cat.url)}")
     for r in rows:
         table.add_row(r.family, r.group, *(str(getattr(r, c)) for c in cols))
     table.add_section()

@@ -74,6 +74,7 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
 
     Example: umat-al predict scans/*.tif --model runs/small --out predictions --samples 20
     """
+    from catalog.names import safe_child
     from umat_al.checkpoint import load_generator
     from umat_al.errors import UmatError
     from umat_al.infer import save_prediction
@@ -85,14 +86,15 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
     missing = [str(p) for p in scans if not p.is_file()]
     if missing:
         raise UmatError(f"no such scan file: {', '.join(missing)}")
+    folders = {path: safe_child(out, path.stem) for path in scans}  # "...png" would write into out/..
     generator = load_generator(model)
     results = []
     for path in scans:
-        result = save_prediction(generator, path, out / path.stem, samples=samples, tile=tile, overlap=overlap)
+        result = save_prediction(generator, path, folders[path], samples=samples, tile=tile, overlap=overlap)
         results.append(result)
         if not json_out:
             sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""
-            err_console.print(f"{path.name}: {out / path.stem}{sigma} ({result['timings']['total_s']:.1f} s)")
+            err_console.print(f"{path.name}: {folders[path]}{sigma} ({result['timings']['total_s']:.1f} s)")
     if json_out:
         console.print_json(json.dumps(results))
 

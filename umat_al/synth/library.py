@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from umat_al.errors import OutputNotEmpty
+from umat_al.io import atomic, atomic_bytes, linear_to_srgb
 from umat_al.synth.heightfields import FAMILIES
 from umat_al.synth.materials import SynthMaterial, generate_material
 from umat_al.synth.mix import check_mix, default_ood_fraction, family_order, glossy_indices
@@ -45,17 +46,6 @@ def ood_indices(n: int, ood_fraction: float, seed: int) -> list[int]:
     """Which of the n materials get out-of-distribution effects (round(n * fraction), seeded)."""
     k = int(round(n * ood_fraction))
     return sorted(int(i) for i in np.random.default_rng([int(seed), 7]).choice(n, size=k, replace=False))
-
-
-def _temp_beside(path: Path) -> Path:
-    """A temp name in path's folder (created with the user's umask, unlike mkstemp's 0600)."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = _temp_beside(path)
-    tmp.write_text(text, newline="")
-    os.replace(tmp, path)
 
 
 def _check_out(out: Path, settings: dict) -> None:
@@ -123,9 +113,9 @@ def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed
     codes = [f"{families[i]}-{i:04d}" for i in range(n)]
     ood = set(ood_indices(n, ood_fraction, seed))
     glossy = set(glossy_indices(families, ood, mix=mix, seed=seed))
-    _write_text(out / MARKER, json.dumps({"generator": GENERATOR, "settings": settings,
-                                          "ood_codes": [codes[i] for i in sorted(ood)],
-                                          "glossy_codes": [codes[i] for i in sorted(glossy)]}, indent=2) + "\n")
+    marker = {"generator": GENERATOR, "settings": settings, "ood_codes": [codes[i] for i in sorted(ood)],
+              "glossy_codes": [codes[i] for i in sorted(glossy)]}
+    atomic_bytes(out / MARKER, (json.dumps(marker, indent=2) + "\n").encode())
     first: dict[str, int] = {}  # the contact sheet shows each family's first ordinary material
     for i in sorted(range(n), key=lambda i: (i in ood or i in glossy, i)):
         first.setdefault(families[i], i)
@@ -154,7 +144,7 @@ def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed
             pool.shutdown(cancel_futures=True)
     lines = ["code,family,scan,maps"] + [f"{c},{families[i]},scans/{c}.tif,maps/{c}.exr"
                                          for i, c in enumerate(codes)]
-    _write_text(out / MANIFEST, "\n".join(lines) + "\n")
+    atomic_bytes(out / MANIFEST, ("\n".join(lines) + "\n").encode())
     contact_sheet(out / CONTACT_SHEET, {examples[i].family: examples[i] for i in _sheet_order(examples, mix)})
     return out / MANIFEST
 
@@ -180,8 +170,6 @@ def contact_sheet(path: Path, examples: dict[str, SynthMaterial]) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from umat_al.io import linear_to_srgb
-
     titles = ("scan (sRGB)", "normals (n+1)/2", "roughness", "specular")
     gap = 6
     rows = []
@@ -204,7 +192,4 @@ def contact_sheet(path: Path, examples: dict[str, SynthMaterial]) -> Path:
         ax.text(-8, (r + 0.5) * cell_h, f"{family}\n({FAMILIES[family]})", ha="right", va="center", fontsize=11)
     for k, title in enumerate(titles):
         ax.text((k + 0.5) * cell_w, -6, title, ha="center", va="bottom", fontsize=11)
-    tmp = _temp_beside(path)
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-    return path
+    return atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
