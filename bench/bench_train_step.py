@@ -1,7 +1,7 @@
 """Training-step cost of the round recipe: an L1-only step against the sharpening phase's steps.
 
     .venv/bin/python bench/bench_train_step.py [--presets tiny small] [--steps 4] [--batch 16]
-        [--patch 64] [--d-every 2] [--threads N]
+        [--patch 64] [--d-every 5] [--threads N]
 
 Per preset, in the layout training uses (`train.MEMORY_FORMAT`), alternating so that load that
 comes and goes hits every variant, the mean seconds of `umat_al.train.train_step` for
@@ -21,6 +21,7 @@ import time
 
 import torch
 
+from pipelines.recipe import ROUND_TRAIN
 from umat_al.losses import LossConfig
 from umat_al.model import build_discriminator, build_generator, describe
 from umat_al.train import MEMORY_FORMAT, train_step
@@ -71,7 +72,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=4, help="timed cycles per variant and pass (after 1 warm-up)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--patch", type=int, default=64)
-    ap.add_argument("--d-every", type=int, default=2)
+    ap.add_argument("--d-every", type=int, default=ROUND_TRAIN["d_every"], help="default: the round recipe's")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = ap.parse_args()
     if args.threads:

@@ -23,14 +23,17 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
                             "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 2,
                             "train": {}}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
-#: a model that learns within a round on a CPU.  The per-map L1 terms with AdamW at 2e-3 on a
+#: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
+#: (`umat_al.losses.render_loss`: what the maps are judged by) with AdamW at 2e-3 on a
 #: cosine schedule, batches of 16 crops of 64², the checkpoint with the lowest validation L1 kept.
 #: Augmentation keeps the scanner's lamp where it is (light from +Y): crops and left-right mirrors.
 #: The paper's adversarial, style and frequency terms are there to sharpen (train.l1_warmup=0.8
-#: adds them over the last fifth, the D on every d_every-th step); in a round's budget they made
-#: the maps worse (docs/learning.md), so they are off.
+#: adds them over the last fifth; the D and the adversarial term on every d_every-th step, which
+#: keeps that phase's steps within 1.5x an L1 step, bench/bench_train_step.py); in a round's budget
+#: they did not make the maps better (docs/learning.md), so they are off.
 ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
-                               "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 2,
+                               "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 5,
+                               "losses": {"render": 1.0},
                                "select_best": True, "cutmix_warmup": 100,
                                "augment_config": {"scale": (1.0, 1.0), "rot90": False, "vflip": 0.0, "hue": 0.0,
                                                   "saturation": 0.0, "value": 0.0, "noise": 0.0, "blur_prob": 0.0,

@@ -8,7 +8,8 @@ from torch import nn
 
 from umat_al.errors import UmatError
 from umat_al.losses import (LossConfig, StyleLoss, adversarial_loss, cutmix_mask, discriminator_loss,
-                            focal_frequency_loss, generator_loss, l1_per_map)
+                            focal_frequency_loss, generator_loss, l1_per_map, render_loss)
+from umat_al.metrics import l_brdf
 from umat_al.model import build_discriminator
 
 
@@ -107,6 +108,31 @@ def test_each_auxiliary_term_alone_has_gradients(only):
                                   config=config)
     total.backward()
     assert set(terms) == {only, "total"} and pred.grad.abs().sum() > 0
+
+
+def test_render_loss_is_the_l_brdf_metric():
+    pred, target = maps(b=2, seed=1), maps(b=2, seed=2)
+    metric = sum(l_brdf(target[i], pred[i]) for i in range(2)) / 2
+    assert metric < float(render_loss(pred, target)) < metric + 0.1
+    rougher = target.clone()
+    rougher[:, 3] = (rougher[:, 3] + 0.3).clamp(max=1.0)
+    assert float(render_loss(rougher, target)) > float(render_loss(target, target)) + 0.02
+
+
+def test_render_loss_has_finite_gradients_where_prediction_and_target_agree():
+    target = maps(seed=2)
+    pred = target.clone().requires_grad_(True)
+    assert float(render_loss(pred, target)) == pytest.approx(0.1, abs=1e-4)
+    render_loss(pred, target).backward()
+    assert torch.isfinite(pred.grad).all()
+
+
+def test_render_term_is_off_in_the_papers_weights_and_added_when_weighted():
+    pred, target = maps(seed=1), maps(seed=2)
+    assert "render" not in generator_loss(pred, target, config=LossConfig(adv=0))[1]
+    total, terms = generator_loss(pred, target, config=LossConfig(adv=0, style=0, freq=0, render=2.0))
+    assert float(total) == pytest.approx(sum(float(terms[f"l1_{m}"]) for m in ("normals", "roughness", "specular"))
+                                         + 2.0 * float(render_loss(pred, target)), rel=1e-5)
 
 
 def test_adversarial_loss_is_non_saturating():

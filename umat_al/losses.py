@@ -3,14 +3,15 @@
 Maps are (B,5,H,W) in umat_al.maps.CHANNELS order; scans (B,3,H,W).  The discriminator is
 umat_al.model.UNetDiscriminator: (scan, maps) -> (encoder logits (B,), decoder logits (B,1,H,W)).
 
-    L_G = Σ_i λ_i L1_i + λ_adv L_adv + λ_style L_style + λ_freq L_freq
+    L_G = Σ_i λ_i L1_i + λ_render L_render + λ_adv L_adv + λ_style L_style + λ_freq L_freq
     L_D = L_Denc + L_Ddec + λ_cons L_cons                      (Schönfeld et al. 2020)
 
 Adversarial terms use the non-saturating logistic loss (softplus of logits).  Style: the paper
 uses LPIPS on 3 of the 5 channels; LPIPS needs downloaded backbone weights, so here the offline
 stand-in is a Gram-matrix (texture) loss on the features of a frozen random conv network built
 from a fixed seed (random-filter texture statistics, Ustyuzhaninov et al. 2017) - never a
-download.  No term needs a render, so nothing here calls umat_al.render.
+download.  L_render is the paper's rendered accuracy L_BRDF (Eq. 3, `umat_al.metrics.l_brdf`) as a
+loss: what the maps are judged by, under the same light-view pairs (off in the paper's weights).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from umat_al.errors import UmatError
+from umat_al.render import LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
 #: (name, channels) of the per-map L1 terms, in CHANNELS order.
 _MAP_SLICES = (("normals", slice(0, 3)), ("roughness", slice(3, 4)), ("specular", slice(4, 5)))
@@ -44,6 +46,7 @@ class LossConfig:
     normals: float = 1.0
     roughness: float = 1.0
     specular: float = 1.0
+    render: float = 0.0
     adv: float = 0.05
     style: float = 1.0
     freq: float = 1.0
@@ -68,6 +71,23 @@ def _rng_device(generator: torch.Generator | None) -> torch.device:
 def l1_per_map(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
     """Mean absolute error of each map: {'normals', 'roughness', 'specular'} -> scalar."""
     return {name: (pred[:, sl] - target[:, sl]).abs().mean() for name, sl in _MAP_SLICES}
+
+
+#: Inside L_render's cube root: |x|^(2/3) has an infinite slope at 0, (x² + ε)^(1/3) a bounded one
+#: (ε^(-1/6) = 10).  The value measured in docs/learning.md.
+RENDER_EPS = 1e-6
+
+
+def render_loss(pred: torch.Tensor, target: torch.Tensor, *, pairs: torch.Tensor = LIGHT_VIEW_PAIRS) -> torch.Tensor:
+    """Eq. (3) of the paper on (B,5,H,W) stacks, differentiable: the mean over pixels of
+    sqrt(mean over the light-view pairs of cbrt(cos²θ_l (f(target) − f(pred))² + ε)), f the BRDF
+    with the metrics' grey albedo: `umat_al.metrics.l_brdf` plus at most ε^(1/6) = 0.1 (what identical
+    maps cost), with bounded gradients where the two agree."""
+    light, view = pairs[:, 0].to(pred), pairs[:, 1].to(pred)
+    fp, ft = (brdf_grey(m[:, :3], m[:, 3:4], m[:, 4:5], light, view) for m in (pred, target))
+    cos2 = light_cosine(light).square()[None, :, None, None]
+    per_pixel = (cos2 * (ft - fp).square() + RENDER_EPS).pow(1.0 / 3.0).mean(1).sqrt()
+    return per_pixel.mean()
 
 
 def focal_frequency_loss(pred: torch.Tensor, target: torch.Tensor, *, alpha: float = 1.0) -> torch.Tensor:
@@ -184,6 +204,8 @@ def generator_loss(pred: torch.Tensor, target: torch.Tensor, *, scan: torch.Tens
     for name, value in l1_per_map(pred, target).items():
         if getattr(config, name) > 0:
             raw[f"l1_{name}"], weights[f"l1_{name}"] = value, getattr(config, name)
+    if config.render > 0:
+        raw["render"], weights["render"] = render_loss(pred, target), config.render
     if config.adv > 0:
         if discriminator is None or scan is None:
             raise ValueError("generator_loss: config.adv > 0 needs `discriminator` and `scan` (or set adv=0)")
