@@ -56,6 +56,44 @@ def test_heads_sample_only_when_asked(tiny):
     assert torch.allclose(a[:, :3].norm(dim=1), torch.ones(()), atol=1e-5)  # samples are valid maps too
 
 
+def test_shared_decoder_feeds_every_head_from_one_decoder():
+    torch.manual_seed(0)
+    shared, separate = build_generator("tiny", shared_decoder=True), build_generator("tiny")
+    assert len(shared.decoders) == 1 and len(separate.decoders) == 3
+    assert parameter_count(separate) - parameter_count(shared) == 2 * parameter_count(separate.decoders[0])
+    with torch.no_grad():
+        feats = shared.eval().trunk(scans())
+        assert len(feats) == 3 and feats[0] is feats[1] is feats[2]
+        clone = Generator(**json.loads(json.dumps(shared.config)))
+        clone.load_state_dict(shared.state_dict())
+        assert torch.equal(clone.eval()(scans()), shared(scans()))
+
+
+def test_head_ensemble_predicts_the_mean_and_samples_one_head_per_element():
+    torch.manual_seed(0)
+    g = build_generator("tiny", head_count=3, p_drop=0.0).eval()
+    with torch.no_grad():
+        feats = g.trunk(scans(4))
+        ensemble = g.mlps[1]  # roughness
+        members = torch.stack([head(feats[1]) for head in ensemble.members])
+        assert not torch.allclose(members[0], members[1])  # initialised independently
+        torch.testing.assert_close(ensemble(feats[1]), members.mean(0))
+        draws = torch.stack([ensemble(feats[1], sample=True) for _ in range(20)])  # (20,B,1,H,W)
+    # without dropout each drawn element is exactly one of the three heads' outputs
+    hits = (draws[:, :, None] == members.transpose(0, 1)[None]).flatten(3).all(-1)  # (20,B,3)
+    assert (hits.sum(-1) == 1).all() and hits.any(dim=(0, 1)).all()
+
+
+def test_head_ensemble_spreads_mc_samples_without_dropout():
+    from umat_al.uncertainty import EPS, mc_predict
+
+    torch.manual_seed(0)
+    single, many = (build_generator("tiny", head_count=k, p_drop=0.0).eval() for k in (1, 3))
+    x = scans(1, 32, 32)[0]
+    assert mc_predict(single, x, samples=6, seed=0).sigma_brdf == pytest.approx(torch.log(torch.tensor(EPS)).item())
+    assert mc_predict(many, x, samples=6, seed=0).sigma_brdf > -10
+
+
 def test_forward_uses_dropout_in_train_mode_only(tiny):
     x = scans()
     with torch.no_grad():

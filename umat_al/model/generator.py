@@ -8,7 +8,10 @@
 `heads` applies the three pixel-wise MLPs, whose hidden layers have dropout p = `p_drop`,
 active iff `sample=True`.  MC Dropout (umat_al.uncertainty) runs `trunk` once and `heads`
 N times.  `forward(x) = heads(trunk(x), sample=self.training)`: in train mode it is ordinary
-dropout training, in eval mode it is the deterministic prediction.
+dropout training, in eval mode it is the deterministic prediction.  With `head_count` K > 1
+each map has K independently initialised heads (`HeadEnsemble`): a sample is one of them, drawn
+per batch element, the prediction their mean; K = 1 is the paper's.  With `shared_decoder` one
+decoder feeds all three heads (a third of the decoders' cost; the paper has one per map).
 
 Normals leave as (x, y, softplus(z)) / |·|: unit length and z > 0 by construction, smooth
 everywhere (an abs() would have a kink at z = 0, a clamp would have no gradient below it).
@@ -99,6 +102,24 @@ class Head(nn.Module):
         return self.to_out(h)
 
 
+class HeadEnsemble(nn.Module):
+    """`count` independently initialised Heads of one map.  Sampling (`sample=True`) gives each
+    batch element one head, drawn at random, with its dropout: in training every head learns from
+    its own share of the batches; under MC Dropout the samples also spread over the heads, so σ
+    holds where they disagree.  The deterministic prediction is the heads' mean."""
+
+    def __init__(self, count: int, *args: Any, **kwargs: Any):
+        super().__init__()
+        self.members = nn.ModuleList(Head(*args, **kwargs) for _ in range(count))
+
+    def forward(self, h: torch.Tensor, *, sample: bool = False) -> torch.Tensor:
+        outs = torch.stack([head(h, sample=sample) for head in self.members])  # (K,B,out,H,W)
+        if not sample:
+            return outs.mean(0)
+        pick = torch.randint(len(self.members), (h.shape[0],), device=h.device)
+        return outs[pick, torch.arange(h.shape[0], device=h.device)]
+
+
 def to_normals(raw: torch.Tensor) -> torch.Tensor:
     """(B,3,H,W) raw -> unit normals with z > 0: (x, y, softplus(z)) / |·|."""
     n = torch.cat([raw[:, :2], F.softplus(raw[:, 2:3])], dim=1)
@@ -116,26 +137,29 @@ class Generator(nn.Module):
     def __init__(self, *, in_channels: int = 3, widths: tuple[int, ...] = (16, 32, 64, 128), blocks: int = 1,
                  groups: int = 8, attn_heads: int = 2, attn_dim_head: int = 16, attn_tokens: int = 8,
                  vit_dim: int = 64, vit_depth: int = 2, vit_heads: int = 2, vit_dim_head: int = 32,
-                 vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2):
+                 vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2,
+                 head_count: int = 1, shared_decoder: bool = False):
         super().__init__()
         widths = tuple(int(w) for w in widths)
-        if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0:
-            raise ValueError(f"Generator: need >= 2 widths, blocks >= 1, 0 <= p_drop < 1; got widths={widths}, "
-                             f"blocks={blocks}, p_drop={p_drop}")
+        if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0 or head_count < 1:
+            raise ValueError(f"Generator: need >= 2 widths, blocks >= 1, 0 <= p_drop < 1, head_count >= 1; got "
+                             f"widths={widths}, blocks={blocks}, p_drop={p_drop}, head_count={head_count}")
         self.config: dict[str, Any] = dict(
             in_channels=in_channels, widths=list(widths), blocks=blocks, groups=groups, attn_heads=attn_heads,
             attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit_dim=vit_dim, vit_depth=vit_depth,
             vit_heads=vit_heads, vit_dim_head=vit_dim_head, vit_patch=vit_patch, head_hidden=head_hidden,
-            head_layers=head_layers, p_drop=p_drop)
+            head_layers=head_layers, p_drop=p_drop, head_count=head_count, shared_decoder=shared_decoder)
         self.p_drop = p_drop
         self.in_channels = in_channels
         self.multiple = 2 ** (len(widths) - 1) * vit_patch
         vit = dict(inner_dim=vit_dim, depth=vit_depth, patch=vit_patch, heads=vit_heads, dim_head=vit_dim_head)
         self.encoder = Encoder(in_channels=in_channels, widths=widths, blocks=blocks, groups=groups,
                                attn_heads=attn_heads, attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit=vit)
-        self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups) for _ in MAPS)
-        self.mlps = nn.ModuleList(Head(widths[0], ch, hidden=head_hidden, layers=head_layers, p_drop=p_drop)
-                                    for _, ch in MAPS)
+        self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups)
+                                      for _ in MAPS[:1 if shared_decoder else None])
+        head = dict(hidden=head_hidden, layers=head_layers, p_drop=p_drop)
+        self.mlps = nn.ModuleList(Head(widths[0], ch, **head) if head_count == 1 else
+                                  HeadEnsemble(head_count, widths[0], ch, **head) for _, ch in MAPS)
 
     @property
     def embed_dim(self) -> int:
@@ -150,7 +174,8 @@ class Generator(nn.Module):
         self._check(x)
         height, width = x.shape[-2:]
         skips, h = self.encoder(pad_to_multiple(x, self.multiple))
-        return [decoder(skips, h)[..., :height, :width] for decoder in self.decoders]
+        feats = [decoder(skips, h)[..., :height, :width] for decoder in self.decoders]
+        return feats * len(MAPS) if len(feats) == 1 else feats
 
     def heads(self, feats: list[torch.Tensor], *, sample: bool = False) -> torch.Tensor:
         """Trunk features -> maps (B,5,H,W); dropout in the MLPs iff `sample`."""
