@@ -6,10 +6,11 @@
 Per preset, in the layout training uses (`train.MEMORY_FORMAT`), alternating so that load that
 comes and goes hits every variant, the mean seconds of `umat_al.train.train_step` for
 - L1: the per-map L1 terms only (the recipe's warm-up, `l1_warmup`);
+- L1+render: with the rendered L_BRDF term too (a round's step, `pipelines.recipe.ROUND_TRAIN`);
 - sharpen: every loss, the discriminator stepped on one step in `--d-every` (the recipe's
   last phase; the mean over a whole cycle of d-every steps);
 - full: every loss and a D step on every step (the paper's step);
-and the ratios sharpen / L1 (goal ≤ 1.5) and full / L1, all measured in this run.  Inputs are
+and the ratios sharpen / L1 (goal ≤ 1.5), full / L1 and L1+render / L1, all measured in this run.  Inputs are
 random patches with unit normals: a step's time does not depend on the pixels.
 """
 
@@ -36,14 +37,16 @@ def batch(b: int, side: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]
     return x.contiguous(memory_format=MEMORY_FORMAT), y.contiguous(memory_format=MEMORY_FORMAT)
 
 
-def cycle_seconds(preset: str, *, b: int, side: int, cycles: int, d_every: int | None) -> tuple[str, list[float]]:
-    """Seconds per step, averaged over cycles of `d_every` steps (D on the first); None: L1 only."""
+def cycle_seconds(preset: str, *, b: int, side: int, cycles: int, d_every: int | None,
+                  render: float = 0.0) -> tuple[str, list[float]]:
+    """Seconds per step, averaged over cycles of `d_every` steps (D on the first); None: L1 only
+    (with the rendered L_BRDF term at weight `render`)."""
     torch.manual_seed(0)
     G = build_generator(preset).train().to(memory_format=MEMORY_FORMAT)
     D = build_discriminator(preset).train().to(memory_format=MEMORY_FORMAT)
     opt_g = torch.optim.AdamW(G.parameters(), lr=2e-4)
     opt_d = torch.optim.AdamW(D.parameters(), lr=2e-4)
-    full = LossConfig()
+    full = LossConfig(render=render)
     l1 = dataclasses.replace(full, adv=0.0, style=0.0, freq=0.0)
     rng = torch.Generator().manual_seed(0)
     x, y = batch(b, side)
@@ -79,20 +82,21 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     print(f"train step, batch {args.batch} of {args.patch}² patches, {torch.get_num_threads()} torch threads, "
           f"D every {args.d_every} steps in the sharpening phase")
-    variants = {"L1": None, "sharpen": args.d_every, "full": 1}
+    variants = {"L1": (None, 0.0), "L1+render": (None, 1.0), "sharpen": (args.d_every, 0.0), "full": (1, 0.0)}
     for preset in args.presets:
         runs: dict[str, list[float]] = {k: [] for k in variants}
         size = ""
         for _ in range(2):
-            for name, d_every in variants.items():
-                size, times = cycle_seconds(preset, b=args.batch, side=args.patch, cycles=args.steps, d_every=d_every)
+            for name, (d_every, render) in variants.items():
+                size, times = cycle_seconds(preset, b=args.batch, side=args.patch, cycles=args.steps, d_every=d_every,
+                                            render=render)
                 runs[name] += times
         mean = {k: sum(v) / len(v) for k, v in runs.items()}
         for name in variants:
-            print(f"{preset:>6} {name:>8}: mean {mean[name]:7.3f} s/step, min {min(runs[name]):7.3f} s  ({size})",
+            print(f"{preset:>6} {name:>9}: mean {mean[name]:7.3f} s/step, min {min(runs[name]):7.3f} s  ({size})",
                   flush=True)
         print(f"{preset:>6}: sharpen / L1 = {mean['sharpen'] / mean['L1']:.2f}x, full / L1 = "
-              f"{mean['full'] / mean['L1']:.2f}x", flush=True)
+              f"{mean['full'] / mean['L1']:.2f}x, L1+render / L1 = {mean['L1+render'] / mean['L1']:.2f}x", flush=True)
 
 
 if __name__ == "__main__":

@@ -135,6 +135,21 @@ def test_render_term_is_off_in_the_papers_weights_and_added_when_weighted():
                                          + 2.0 * float(render_loss(pred, target)), rel=1e-5)
 
 
+def test_render_term_on_a_drawn_subset_of_pairs():
+    from umat_al.render import LIGHT_VIEW_PAIRS
+
+    pred, target = maps(seed=1), maps(seed=2)
+    config = LossConfig(normals=0, roughness=0, specular=0, adv=0, style=0, freq=0, render=1.0, render_pairs=5)
+    draws = [float(generator_loss(pred, target, config=config, generator=torch.Generator().manual_seed(s))[0])
+             for s in (0, 0, 1)]
+    assert draws[0] == draws[1] != draws[2]  # the loss generator draws the pairs
+    g = torch.Generator().manual_seed(0)
+    pairs = LIGHT_VIEW_PAIRS[torch.randperm(len(LIGHT_VIEW_PAIRS), generator=g)[:5]]
+    assert draws[0] == pytest.approx(float(render_loss(pred, target, pairs=pairs)), rel=1e-6)
+    with pytest.raises(UmatError, match="render_pairs"):
+        LossConfig(render_pairs=51)
+
+
 def test_adversarial_loss_is_non_saturating():
     fooled, caught = (float(adversarial_loss(Constant(v), scan(), maps())) for v in (5.0, -5.0))
     assert fooled < 0.02 and caught == pytest.approx(2 * math.log1p(math.exp(5.0)), rel=1e-5)

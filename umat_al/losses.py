@@ -38,6 +38,8 @@ class LossConfig:
     put each weighted auxiliary term within an order of magnitude of the pixel L1 terms at the
     start of training (measured with the tiny preset on synthetic maps).  Out-of-range
     settings raise UmatError (they come from the user's command line).
+    `render_pairs` > 0 evaluates L_render on that many of the light-view pairs, drawn afresh each
+    step (0: all 50): the term's cost is ~1× an L1 step with all of them.
     `cutmix_prob` is the chance that a discriminator step also trains on a CutMix of real and
     fake maps (Schönfeld et al. anneal it from 0 to 0.5; a trainer may pass its own).  The
     ablation's "U-Net D. without regularisation" is cons=0, cutmix_prob=0.
@@ -47,6 +49,7 @@ class LossConfig:
     roughness: float = 1.0
     specular: float = 1.0
     render: float = 0.0
+    render_pairs: int = 0
     adv: float = 0.05
     style: float = 1.0
     freq: float = 1.0
@@ -58,8 +61,11 @@ class LossConfig:
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name != "style_seed" and not value >= 0:
+            if f.name not in ("style_seed", "render_pairs") and not value >= 0:
                 raise UmatError(f"LossConfig.{f.name} = {value}: weights must be >= 0")
+        if not 0 <= self.render_pairs <= len(LIGHT_VIEW_PAIRS) or self.render_pairs != int(self.render_pairs):
+            raise UmatError(f"LossConfig.render_pairs = {self.render_pairs}: expected a count from 0 (all) to "
+                            f"{len(LIGHT_VIEW_PAIRS)}")
         if self.cutmix_prob > 1:
             raise UmatError(f"LossConfig.cutmix_prob = {self.cutmix_prob}: a probability, expected <= 1")
 
@@ -205,7 +211,11 @@ def generator_loss(pred: torch.Tensor, target: torch.Tensor, *, scan: torch.Tens
         if getattr(config, name) > 0:
             raw[f"l1_{name}"], weights[f"l1_{name}"] = value, getattr(config, name)
     if config.render > 0:
-        raw["render"], weights["render"] = render_loss(pred, target), config.render
+        pairs = LIGHT_VIEW_PAIRS
+        if config.render_pairs:
+            pairs = pairs[torch.randperm(len(pairs), generator=generator, device=_rng_device(generator))[:config.render_pairs]
+                          .to(pairs.device)]
+        raw["render"], weights["render"] = render_loss(pred, target, pairs=pairs), config.render
     if config.adv > 0:
         if discriminator is None or scan is None:
             raise ValueError("generator_loss: config.adv > 0 needs `discriminator` and `scan` (or set adv=0)")
