@@ -299,6 +299,19 @@ def test_patience_stops_early_and_a_resume_stays_stopped(tmp_path, pairs, monkey
     assert (again.step, again.stopped) == (8, True)
 
 
+def test_select_from_ignores_the_early_validations(tmp_path, pairs, monkeypatch):
+    from umat_al import train as trainer
+
+    scores = iter([0.1, 0.3, 0.4, 0.6, 0.45, 0.7])  # validations at steps 2, 4, ..., 12
+    monkeypatch.setattr(trainer, "validate", lambda model, data: {"l_brdf": next(scores)})
+    config = TrainConfig(steps=12, select_best=True, select_on="l_brdf", select_from=0.5, baseline=True,
+                         **{**FAST, "val_every": 2})
+    result = train(pairs[:4], tmp_path / "run", config, val_pairs=pairs[4:5], progress=False)
+    assert result.best == {"step": 6, "l_brdf": 0.4}  # not step 2's 0.1 (before half of the steps) nor 4's
+    with pytest.raises(UmatError, match="select_from"):
+        TrainConfig(select_from=1.0)
+
+
 def test_until_pauses_a_run_that_resumes_to_the_straight_weights(tmp_path, pairs):
     config = TrainConfig(steps=8, schedule="cosine", warmup_steps=2, l1_warmup=0.5, **FAST)
     train(pairs[:4], tmp_path / "straight", config, progress=False)

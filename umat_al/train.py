@@ -70,8 +70,9 @@ class TrainConfig:
     `select_on` (a key of `validate`: `l1`, the per-map L1 the model is fitted on, by default;
     L_BRDF of a handful of materials swings too much to choose by) is the lowest so far, that
     generator is saved as the run's BEST checkpoint, which
-    `checkpoint.load_generator` returns; with `patience` > 0 training stops once that many
-    validations in a row brought no improvement.  Never select on the materials a model is
+    `checkpoint.load_generator` returns; validations before the `select_from` share of the steps
+    do not compete (a few validation materials can make a barely trained model look best); with
+    `patience` > 0 training stops once that many validations in a row brought no improvement.  Never select on the materials a model is
     then reported on.
     """
 
@@ -94,6 +95,7 @@ class TrainConfig:
     d_every: int = 1
     select_best: bool = False
     select_on: str = "l1"
+    select_from: float = 0.0
     patience: int = 0
     adversarial: bool = True
     baseline: bool = False
@@ -125,6 +127,8 @@ class TrainConfig:
             raise UmatError(f"TrainConfig.select_on = {self.select_on!r}: expected one of {', '.join(SELECT_ON)}")
         if not 0.0 <= self.l1_warmup <= 1.0:
             raise UmatError(f"TrainConfig.l1_warmup = {self.l1_warmup}: a share of the steps, expected 0..1")
+        if not 0.0 <= self.select_from < 1.0:
+            raise UmatError(f"TrainConfig.select_from = {self.select_from}: expected a share of the steps in [0, 1)")
         if self.warmup_steps < 0 or self.patience < 0:
             raise UmatError(f"TrainConfig: warmup_steps ({self.warmup_steps}) and patience ({self.patience}) "
                             f"must be >= 0")
@@ -386,7 +390,7 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
         nonlocal best, stale, stopped
         val_history.append({"step": step, **validate(G, val_set)})
         G.train()
-        if not config.select_best:
+        if not config.select_best or step < config.select_from * config.steps:
             return
         score = val_history[-1][config.select_on]
         if best is None or score < best[config.select_on]:
