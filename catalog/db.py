@@ -1,9 +1,16 @@
 """Engines, sessions and the catalog handle: where the database is, and how to write to it.
 
 The URL comes from `--db` (a SQLAlchemy URL, or a path meaning a SQLite file), else the
-`UMAT_AL_DB` environment variable, else `./umat-al.db`.  The store directory comes from
-`--store`, else `UMAT_AL_STORE`, else `NAME.store/` beside the SQLite file `NAME.db`.
-Nothing happens at import: engines are built when a Catalog is.
+`UMAT_AL_DB` environment variable, else `./umat-al.db`; `postgresql://` means psycopg 3
+(`pip install -e .[postgres]`).  Where the store and the runs folder are is recorded in the
+catalog at `init` (catalog.locations).  Nothing happens at import: engines are built when a
+Catalog is.
+
+Write transactions (`Catalog.transaction`, migrations) on SQLite begin with BEGIN IMMEDIATE:
+they hold the write lock from their first statement, so what they read cannot change before
+they write; a second writer waits (up to 30 s).  On PostgreSQL (READ COMMITTED), a read that a
+write depends on takes its row lock: `select(...).with_for_update()` (a no-op on SQLite).
+Migrations run one at a time (an advisory lock on PostgreSQL, the write lock on SQLite).
 """
 
 from __future__ import annotations
@@ -13,25 +20,31 @@ import os
 import re
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy import Connection, Engine, create_engine, event, text
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 
+from catalog import locations
 from catalog.errors import CatalogUnavailable, NotInitialised, UnknownRevision
+from catalog.locations import RUNS, STORE, sqlite_file
 from catalog.models import Event
 from catalog.store import Staged, Store
 
 DEFAULT_DB = "umat-al.db"
-DEFAULT_STORE = "umat-al.store"
 MIGRATIONS = Path(__file__).parent / "migrations"
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+#: pg_advisory_xact_lock key that serialises migrations ("umat-alm" as a big-endian int64).
+MIGRATION_LOCK = int.from_bytes(b"umat-alm", "big")
+POSTGRES_HINT = "pip install -e '.[postgres]' (psycopg 3), and use postgresql://USER@HOST/DB"
+
+T = TypeVar("T")
 
 
 def resolve_url(db: str | None = None) -> str:
@@ -42,21 +55,15 @@ def resolve_url(db: str | None = None) -> str:
     return f"sqlite:///{value}"
 
 
-def _sqlite_file(url: str) -> Path | None:
-    """The file behind a SQLite URL; None for other backends and in-memory databases."""
-    parsed = make_url(url)
-    if parsed.get_backend_name() != "sqlite":
-        return None
-    database = parsed.database or ""
-    if database in ("", ":memory:") or database.startswith("file:"):
-        return None
-    return Path(database)
-
-
 def default_store_dir(url: str) -> Path:
     """`X.store/` beside the SQLite file `X.db`; `./umat-al.store` for any other database."""
-    path = _sqlite_file(url)
-    return path.with_suffix(".store") if path is not None else Path(DEFAULT_STORE)
+    return locations.default(url, STORE)
+
+
+def where(url: str) -> str:
+    """How a message names the database: the SQLite file's path, else the URL (password hidden)."""
+    path = sqlite_file(url)
+    return str(path) if path is not None else shown(url)
 
 
 def shown(url: str) -> str:
@@ -86,20 +93,62 @@ def _sqlite_begin_immediate(connection: Any) -> None:
     connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
-def make_engine(url: str, *, atomic_ddl: bool = False) -> Engine:
+def _parse(url: str) -> URL:
+    """`url` as SQLAlchemy reads it; `postgresql://` names psycopg 3, the driver of the extra."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise CatalogUnavailable(f"{shown(url)}: not a database URL; give a SQLite file path, "
+                                 "sqlite:///PATH or postgresql://USER@HOST/DB") from None
+    return parsed.set(drivername="postgresql+psycopg") if parsed.drivername == "postgresql" else parsed
+
+
+def make_engine(url: str, *, immediate: bool = False) -> Engine:
     """An engine for `url`; SQLite connections get WAL, foreign keys and a 30 s busy timeout.
 
-    `atomic_ddl` (SQLite only; what migrations use): every transaction starts with
-    BEGIN IMMEDIATE and includes DDL, so an upgrade applies entirely or not at all, and two
-    concurrent upgrades queue on the write lock instead of racing.
+    `immediate` (SQLite; what write transactions and migrations use): the driver's own
+    transaction handling is off and every transaction starts with BEGIN IMMEDIATE, so it holds
+    the write lock from its first statement and includes DDL (an upgrade applies entirely or
+    not at all).  CatalogUnavailable, in one line, for an unknown scheme or a missing driver.
     """
-    engine = create_engine(url)
+    parsed = _parse(url)
+    try:
+        engine = create_engine(parsed)
+    except NoSuchModuleError:
+        raise CatalogUnavailable(f"{shown(url)}: unknown database type {parsed.drivername!r}; give a "
+                                 "SQLite file path, sqlite:///PATH or postgresql://USER@HOST/DB") from None
+    except ImportError as e:
+        hint = POSTGRES_HINT if parsed.get_backend_name() == "postgresql" else \
+            "install it, or use SQLite or PostgreSQL (the backends UMat-AL is tested on)"
+        raise CatalogUnavailable(f"{shown(url)}: the database driver {e.name or parsed.drivername!r} "
+                                 f"is not installed; {hint}") from None
     if engine.dialect.name == "sqlite":
         event.listen(engine, "connect", _sqlite_on_connect)
-        if atomic_ddl:
+        if immediate:
             event.listen(engine, "connect", _sqlite_driver_transactions_off)
             event.listen(engine, "begin", _sqlite_begin_immediate)
     return engine
+
+
+def lock_migrations(connection: Connection) -> None:
+    """Wait until no other process migrates this database; held until the transaction ends.
+
+    PostgreSQL: a transaction-level advisory lock.  SQLite: the migration's transaction began
+    with BEGIN IMMEDIATE (make_engine(immediate=True)), which already holds the write lock."""
+    if connection.dialect.name == "postgresql":
+        connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK})
+
+
+def damaged(error: BaseException, url: str) -> CatalogUnavailable | None:
+    """For a SQLite error saying the file is damaged or not a database: the one-line error to raise."""
+    orig = getattr(error, "orig", None)
+    code = getattr(orig, "sqlite_errorname", None) if isinstance(error, DBAPIError) else None
+    if code == "SQLITE_NOTADB":
+        return CatalogUnavailable(f"{where(url)}: not a SQLite database ({orig}); pass the catalog's file with --db")
+    if code == "SQLITE_CORRUPT":
+        return CatalogUnavailable(f"{where(url)}: the database file is damaged ({orig}); restore it "
+                                  "from a backup (or pass another --db)")
+    return None
 
 
 def alembic_config(connection: Any = None, *, script_location: Path = MIGRATIONS) -> Config:
@@ -147,20 +196,44 @@ class Transaction:
 
 
 class Catalog:
-    """An open catalog: `.url`, `.engine`, `.store`; sessions and transactions from here.
+    """An open catalog: `.url`, `.engine`, `.store`, `.runs`; sessions and transactions from here.
 
-    Build it with `init_catalog` (create/upgrade) or `open_catalog` (must exist, must be current).
+    Build it with `init_catalog` (create/upgrade) or `open_catalog` (must exist, must be current):
+    they read where the catalog records its store and runs folder (catalog.locations).
     """
 
-    def __init__(self, url: str, *, store: Store | str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, url: str, *, store: Store | str | os.PathLike[str] | None = None,
+                 runs: str | os.PathLike[str] | None = None) -> None:
         self.url = url
         self.engine = make_engine(url)
-        if not isinstance(store, Store):
-            store = Store(store or os.environ.get("UMAT_AL_STORE") or default_store_dir(url))
-        self.store = store
+        self._writer: Engine | None = None
+        self._store_given = store
+        self._runs_given = runs
+        self.recorded: dict[str, Path] = {}
+        self.store = store if isinstance(store, Store) else Store(locations.choose(url, STORE, store, {}))
 
     def __repr__(self) -> str:
-        return f"Catalog({shown(self.url)!r}, store={str(self.store.root)!r})"
+        return f"Catalog({shown(self.url)!r}, store={str(self.store.root)!r}, runs={str(self.runs)!r})"
+
+    @property
+    def runs(self) -> Path:
+        """The folder of the campaigns' round folders: as given, $UMAT_AL_RUNS, recorded, or the default."""
+        return locations.choose(self.url, RUNS, self._runs_given, self.recorded)
+
+    def use_recorded(self, recorded: locations.Locations) -> None:
+        """Take the store and runs folders the catalog records, where none was given."""
+        self.recorded = dict(recorded)
+        if self._store_given is None:
+            self.store = Store(locations.choose(self.url, STORE, None, self.recorded))
+
+    @property
+    def writer(self) -> Engine:
+        """The engine of write transactions: on SQLite one whose transactions BEGIN IMMEDIATE."""
+        if self.engine.dialect.name != "sqlite":
+            return self.engine
+        if self._writer is None:
+            self._writer = make_engine(self.url, immediate=True)
+        return self._writer
 
     def __enter__(self) -> Catalog:
         return self
@@ -169,8 +242,10 @@ class Catalog:
         self.close()
 
     def close(self) -> None:
-        """Release the engine's connections."""
+        """Release the engines' connections."""
         self.engine.dispose()
+        if self._writer is not None:
+            self._writer.dispose()
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -182,8 +257,10 @@ class Catalog:
             try:
                 yield session
                 session.commit()
-            except BaseException:
+            except BaseException as e:
                 session.rollback()
+                if (error := damaged(e, self.url)) is not None:
+                    raise error from None
                 raise
 
     @contextmanager
@@ -201,11 +278,14 @@ class Catalog:
         orphan files, never a row pointing at a missing file; `fsck` reports them.
         Do not call `tx.session.commit()` inside the block: that would commit rows before
         their files are published.
+        On SQLite the transaction holds the write lock from its first statement (BEGIN
+        IMMEDIATE): what it reads stays true until it commits.  On PostgreSQL, read the rows
+        that a write depends on with `.with_for_update()`.
         (Two writers storing the same new bytes at once, one of which then fails at commit,
         could remove a file the other just relied on; a hard-link publish keeps the first
         writer as the only "new" one, which makes this window tiny.)
         """
-        session = Session(self.engine, expire_on_commit=False)
+        session = Session(self.writer, expire_on_commit=False)
         tx = Transaction(session, self.store, actor)
         published: list[str] = []
         try:
@@ -215,12 +295,14 @@ class Catalog:
                 if self.store.publish(staged):
                     published.append(staged.sha256)
             session.commit()
-        except BaseException:
+        except BaseException as e:
             session.rollback()
             for staged in tx.staged.values():
                 self.store.discard(staged)
             for sha in published:
                 self.store.unpublish(sha)
+            if (error := damaged(e, self.url)) is not None:
+                raise error from None
             raise
         finally:
             session.close()
@@ -236,7 +318,12 @@ def _current_heads(engine: Engine, url: str) -> tuple[str, ...]:
         with engine.connect() as connection:
             return tuple(MigrationContext.configure(connection).get_current_heads())
     except DBAPIError as e:  # unreachable server, unreadable file, not a database, …
-        raise CatalogUnavailable(f"{shown(url)}: cannot open the database: {e.orig}") from None
+        raise damaged(e, url) or CatalogUnavailable(
+            f"{where(url)}: cannot open the database: {_first_line(e.orig)}") from None
+
+
+def _first_line(error: BaseException | None) -> str:
+    return str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
 
 
 def _check_schema(engine: Engine, url: str, *, script_location: Path = MIGRATIONS,
@@ -259,31 +346,50 @@ def _check_schema(engine: Engine, url: str, *, script_location: Path = MIGRATION
             f"UMat-AL's {head}; run `umat-al init` to upgrade it")
 
 
-def upgrade(url: str, *, script_location: Path = MIGRATIONS, revision: str = "head") -> None:
-    """Run the migrations up to `revision` in one transaction (atomic on SQLite too)."""
-    engine = make_engine(url, atomic_ddl=True)
+def upgrade(url: str, *, script_location: Path = MIGRATIONS, revision: str = "head",
+            then: Callable[[Connection], T] | None = None) -> T | None:
+    """Run the migrations up to `revision` in one transaction (atomic on SQLite too), one at a
+    time (lock_migrations; Alembic's own state is global, so also one thread at a time); then
+    `then(connection)`, in the same transaction, under the same lock, and return what it returns."""
+    engine = make_engine(url, immediate=True)
     try:
         with engine.begin() as connection:
+            lock_migrations(connection)
             command.upgrade(alembic_config(connection, script_location=script_location), revision)
+            return then(connection) if then is not None else None
     except OperationalError as e:  # read-only file, disk full, locked past the timeout
-        raise CatalogUnavailable(f"{shown(url)}: cannot upgrade the database: {e.orig}") from None
+        if (error := damaged(e, url)) is not None:
+            raise error from None
+        raise CatalogUnavailable(f"{where(url)}: cannot upgrade the database: {_first_line(e.orig)}") from None
     finally:
         engine.dispose()
 
 
-def init_catalog(db: str | None = None, store: str | os.PathLike[str] | None = None) -> Catalog:
-    """Create the catalog, or upgrade it to the newest schema (safe to run again)."""
+def init_catalog(db: str | None = None, store: str | os.PathLike[str] | None = None,
+                 runs: str | os.PathLike[str] | None = None) -> Catalog:
+    """Create the catalog, or upgrade it to the newest schema (safe to run again).
+
+    Records where the store and the runs folder are: `store`/`runs` (or $UMAT_AL_STORE,
+    $UMAT_AL_RUNS) where given, else what the catalog already records, else the defaults."""
     url = resolve_url(db)
-    path = _sqlite_file(url)
+    path = sqlite_file(url)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-    catalog = Catalog(url, store=store)
+    catalog = Catalog(url, store=store)  # runs: recorded below; $UMAT_AL_RUNS still overrides it
     try:
         try:
             _check_schema(catalog.engine, url, behind_ok=True)
         except NotInitialised:
             pass
-        upgrade(url)
+
+        def record(connection: Connection) -> dict[str, Path]:
+            before = locations.read(connection, url)
+            chosen = {STORE: locations.choose(url, STORE, store, before),
+                      RUNS: locations.choose(url, RUNS, runs, before)}
+            locations.record(connection, url, chosen)
+            return locations.read(connection, url)
+
+        catalog.use_recorded(upgrade(url, then=record) or {})
         catalog.store.root.mkdir(parents=True, exist_ok=True)
     except BaseException:
         catalog.close()
@@ -294,13 +400,17 @@ def init_catalog(db: str | None = None, store: str | os.PathLike[str] | None = N
 def open_catalog(db: str | None = None, store: str | os.PathLike[str] | None = None) -> Catalog:
     """Open an existing catalog at the current schema; NotInitialised / UnknownRevision if not."""
     url = resolve_url(db)
-    path = _sqlite_file(url)
+    path = sqlite_file(url)
     if path is not None and not path.is_file():
         raise NotInitialised(f"{path}: no catalog here; run `umat-al init` to create it (or pass --db)")
     catalog = Catalog(url, store=store)
     try:
         _check_schema(catalog.engine, url)
-    except BaseException:
+        with catalog.engine.connect() as connection:
+            catalog.use_recorded(locations.read(connection, url))
+    except BaseException as e:
         catalog.close()
+        if (error := damaged(e, url)) is not None:
+            raise error from None
         raise
     return catalog

@@ -27,6 +27,12 @@ class StoreCorrupt(CatalogError):
     """A stored file is missing or its bytes do not match its sha256 name."""
 
 
+class StoreWriteFailed(CatalogError):
+    """The store could not be written (disk full, quota, read-only, I/O error); nothing was kept."""
+
+    exit_code = 74  # sysexits EX_IOERR
+
+
 class CatalogUnavailable(CatalogError):
     """The database cannot be opened or reached (bad path, permissions, server down)."""
 

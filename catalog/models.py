@@ -293,6 +293,15 @@ class Event(Base):
     details: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
 
 
+class Setting(Base):
+    """A catalog-wide setting by name: where the store and the runs folder are (catalog.locations)."""
+
+    __tablename__ = "settings"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(Text)
+
+
 def get_family(session: Session, name: str) -> Family:
     """The family called `name`; UnknownFamily (listing the known ones) if there is none."""
     family = session.scalar(select(Family).where(Family.name == name))

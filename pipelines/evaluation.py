@@ -211,6 +211,19 @@ def trivial_warning(test: dict[str, Any], *, who: str = "the model") -> str | No
             f"and specular) on {skills}; its σ_BRDF and picks rest on a model that has not learned")
 
 
+#: A family's first test material comes at this many materials (catalog.splits: round(10% of n), half to even).
+FIRST_TEST_AT = 6
+
+
+def untested_warning(n_test: int, *, who: str = "the round") -> str | None:
+    """A one-line `warning: …` when an evaluation had no test material to measure, else None."""
+    if n_test:
+        return None
+    return (f"warning: {who} was evaluated on 0 test materials: no measured material is in the test split "
+            f"(a family gets its first at {FIRST_TEST_AT} materials; import the test materials' measurements), "
+            f"so no metric says how good its model is")
+
+
 def train_curve(run: Path) -> list[dict[str, float]]:
     """The training losses the trainer logged (history.json), one row per log interval."""
     try:

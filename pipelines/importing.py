@@ -11,7 +11,8 @@ so a curator fixes everything in one go.  Codes and family names must follow `ca
 from __future__ import annotations
 
 import csv
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -19,7 +20,8 @@ from pathlib import Path
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
-from catalog.db import Catalog
+from catalog.db import Catalog, Transaction
+from catalog.errors import StoreWriteFailed
 from catalog.models import Campaign, Family, Material, Measurement, Selection
 from catalog.models import Scan as ScanRow
 from catalog.names import name_problem
@@ -112,7 +114,7 @@ def _stem_code(path: Path) -> str:
 def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]:
     """Rows of a manifest CSV (code, family, scan, maps); paths relative to its folder."""
     try:
-        with open(manifest, newline="", encoding="utf-8") as fh:
+        with open(manifest, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.DictReader(fh))
             header = set(rows[0].keys()) if rows else set()
     except (OSError, UnicodeDecodeError, csv.Error) as e:
@@ -139,9 +141,10 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
 
 
 def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes: set[str],
-             rejected: list) -> list[_Item]:
-    """The manifest's rows (only those whose file is among `paths`, if any), or the files given;
-    an item whose code breaks the naming rule (catalog.names) is rejected."""
+             rejected: list, codes: Collection[str] | None = None) -> list[_Item]:
+    """The manifest's rows (only those whose file is among `paths`, if any, and whose code is among
+    `codes`, if given), or the files given; an item whose code breaks the naming rule
+    (catalog.names) is rejected."""
     files = _expand([Path(p) for p in paths], suffixes, rejected)
     if manifest is None:
         items = [_Item(_stem_code(f), f, str(f)) for f in files]
@@ -150,6 +153,8 @@ def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes
         if paths:
             wanted = {f.resolve() for f in files}
             items = [it for it in items if it.path.resolve() in wanted]
+        if codes is not None:  # two rows may share a file: the file alone does not say which row
+            items = [it for it in items if it.code in codes]
     named = []
     for it in items:
         problem = name_problem(it.code, "code")
@@ -222,30 +227,53 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
         checked.append((it, scan, sha))
     if rejected:
         raise ImportRejected("scans", rejected)
+    try:
+        return _store_scans(cat, checked, device=device, actor=actor)
+    except IntegrityError:
+        # Another import added some of these between our check and our commit (on PostgreSQL its
+        # rows were not committed yet when we read; on SQLite the transaction waits for it):
+        # nothing was stored; check again, and they are "already present" now.
+        return _store_scans(cat, checked, device=device, actor=actor)
 
+
+def _store_scans(cat: Catalog, checked: list[tuple[_Item, io.Scan, str]], *, device: str | None,
+                 actor: str) -> ImportSummary:
+    """Add the checked scans in one transaction, checked again against the catalog as it is now:
+    scans another import added meanwhile are "already present", conflicting ones rejected."""
     summary = ImportSummary("scans")
-    with cat.transaction(actor=actor) as tx:
+    with _all_or_nothing(cat, actor) as tx:
+        _stage(tx, [(it.path, {sha}) for it, _, sha in checked], "scans")
         s = tx.session
         fams = {f.name: f for f in s.scalars(select(Family))}
+        family_of = {f.id: f.name for f in fams.values()}
         mats = {m.code: m for m in s.scalars(select(Material))}
-        new_materials = []
+        known: dict[int, set[str]] = {}
+        for mid, sha in s.execute(select(ScanRow.material_id, ScanRow.sha256)):
+            known.setdefault(mid, set()).add(sha)
+        new_materials, conflicts = [], []
         for it, scan, sha in checked:
             mat = mats.get(it.code)
-            if mat is not None and (mat.id, sha) in known:
+            if mat is not None and sha in known.get(mat.id, ()):
                 summary.present.append(it.code)
+                continue
+            if mat is not None and (family_of[mat.family_id] != it.family or known.get(mat.id)):
+                why = f"is in family {family_of[mat.family_id]!r}" if family_of[mat.family_id] != it.family \
+                    else "has a different scan"
+                conflicts.append((it.where, f"material {it.code!r} was imported meanwhile and {why}"))
                 continue
             if mat is None:
                 mat = Material(code=it.code, family=fams[it.family])
                 s.add(mat)
                 mats[it.code] = mat
                 new_materials.append(mat)
-            _check_unchanged(it.path, "scans", tx.put_file(it.path), {sha})
             h, w = scan.size
             s.add(ScanRow(material=mat, sha256=sha, filename=it.path.name, width=w, height=h,
                           channels=scan.channels, bit_depth=scan.bit_depth,
                           color_space=scan.color_space, ppi=scan.ppi, device=device))
             tx.event("import.scan", it.code, sha256=sha, file=str(it.path), device=device)
             summary.added.append(it.code)
+        if conflicts:
+            raise ImportRejected("scans", conflicts)
         s.flush()
         if new_materials:
             assign_splits(s, new_materials)
@@ -255,14 +283,16 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
 # --- measurements ----------------------------------------------------------------------------
 
 def import_measurements(cat: Catalog, paths: Sequence[Path] = (), *, manifest: Path | None = None,
-                        instrument: str | None = None, measured_at: datetime | None = None,
-                        actor: str = "cli", progress: Progress | None = None) -> ImportSummary:
-    """Import measured map stacks (EXR, or per-map 16-bit PNG/TIFF), matched to materials by code.
+                        codes: Collection[str] | None = None, instrument: str | None = None,
+                        measured_at: datetime | None = None, actor: str = "cli",
+                        progress: Progress | None = None) -> ImportSummary:
+    """Import measured map stacks (EXR, or per-map 16-bit PNG/TIFF), matched to materials by code;
+    with `manifest` and `codes`, only the rows of those codes.
 
     Requested selections of a measured material are marked measured in the same transaction.
     """
     rejected: list[tuple[str, str]] = []
-    items = _collect(paths, manifest, "maps", MAP_SUFFIXES, rejected)
+    items = _collect(paths, manifest, "maps", MAP_SUFFIXES, rejected, codes)
     if manifest is None:  # per-map files come in threes: keep one entry per stack
         by_stack: dict[tuple[Path, str], _Item] = {}
         for it in items:
@@ -324,15 +354,15 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
 
     summary = ImportSummary("measurements")
     when = measured_at or datetime.now(timezone.utc)
-    with cat.transaction(actor=actor) as tx:
+    with _all_or_nothing(cat, actor) as tx:
+        _stage(tx, [(f, set(hashes)) for _, _, files, hashes, present in checked if not present for f in files],
+               "measurements")
         s = tx.session
         for it, stack, files, hashes, present in checked:
             mid = mats[it.code][0]
             if present:
                 summary.present.append(it.code)
             else:
-                for f in files:
-                    _check_unchanged(f, "measurements", tx.put_file(f), set(hashes))
                 h, w = stack.size
                 s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
                                   specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
@@ -352,6 +382,25 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
             elif campaigns and not present and mats[it.code][1] == "pool":
                 summary.not_requested.append(it.code)
     return summary
+
+
+@contextmanager
+def _all_or_nothing(cat: Catalog, actor: str) -> Iterator[Transaction]:
+    """`cat.transaction`; a store that cannot be written (disk full) also says that nothing was imported."""
+    try:
+        with cat.transaction(actor=actor) as tx:
+            yield tx
+    except StoreWriteFailed as e:
+        raise StoreWriteFailed(f"{e}; nothing was imported (the catalog and store are unchanged)") from None
+
+
+def _stage(tx: Transaction, files: Iterable[tuple[Path, set[str]]], kind: str) -> None:
+    """Copy each file that the store lacks into its staging area, checking it still has the bytes
+    that were checked.  Before the transaction's first statement, so the database's write lock
+    (SQLite: BEGIN IMMEDIATE) is not held while bytes are copied."""
+    for path, hashes in files:
+        if not all(tx.store.has(sha) for sha in hashes):
+            _check_unchanged(path, kind, tx.put_file(path), hashes)
 
 
 def _check_unchanged(path: Path, kind: str, stored: str, checked: set[str]) -> None:

@@ -236,8 +236,8 @@ def retrain(step: Step, rnd: Round, error: BadCheckpoint) -> str:
 def evaluate(step: Step) -> str:
     """Round.metrics on the test split beside the trivial predictor's (the training set's mean
     roughness and specular), + embedding map, training curve; state -> scoring.  The message ends
-    in a `warning:` line when the model does not beat the trivial predictor."""
-    from pipelines.evaluation import headline, pool_means, trivial_warning
+    in a `warning:` line when there was no test material or the model does not beat the trivial predictor."""
+    from pipelines.evaluation import headline, pool_means, trivial_warning, untested_warning
 
     camp, rnd = _load(step)
     try:
@@ -274,7 +274,8 @@ def evaluate(step: Step) -> str:
                  l_brdf=metrics["test"].get("l_brdf"), skill_l_brdf=metrics["test"].get("skill_l_brdf"),
                  n_test=len(test))
     said = headline(metrics["test"])
-    warning = trivial_warning(metrics["test"], who=f"round {rnd.index}'s model")
+    warning = (untested_warning(len(test), who=f"round {rnd.index}")
+               or trivial_warning(metrics["test"], who=f"round {rnd.index}'s model"))
     return (f"round {rnd.index}: evaluated on {len(test)} test materials" + (f": {said}" if said else "")
             + (f"\n{warning}" if warning else ""))
 

@@ -6,9 +6,11 @@ strategy), the picks with their thumbnails, the pool's feature-space map, the tr
 timings and the model's identity; it writes both files atomically into
 `runs_dir(cat)/<campaign>/round-<index>/`.  Every accuracy number stands beside the trivial
 predictor's (flat normals, the pool's mean roughness and specular) with the skill; a round whose
-model does not beat it gets a red banner at the top.  Pieces that are absent (a round still
-training, the final round that picks nothing, an older round evaluated before the trivial
-predictor and the sparsification curve were measured) are said so in words or shown as "—".
+model does not beat it gets a red banner at the top, and so does a round evaluated on no test
+material at all (a library too small for a test split: nothing on the page measures it).
+Pieces that are absent (a round still training, the final round that picks nothing, an older
+round evaluated before the trivial predictor and the sparsification curve were measured) are
+said so in words or shown as "—".
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import get_campaign, pool
-from pipelines.evaluation import SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
+from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
 from pipelines.rounds import COLD_START, next_budget
 from pipelines.workspace import round_dir
 from umat_al.errors import UmatError
@@ -207,7 +209,7 @@ def _summary(d: dict) -> str:
         return f"{head}: not evaluated yet (state: {state})."
     test = m.get("test", {})
     parts = [f"trained on {fmt(m.get('n_train'))} materials ({fmt(r['budget'])}% of the pool)"]
-    n_test = len(m.get("per_material", [])) or d["counts"]["test_measured"]
+    n_test = len(m.get("per_material", []))
     lb = f"L_BRDF on {n_test} test materials {fmt(test.get('l_brdf'))}"
     if d["previous"] is not None:
         lb += f" ({fmt_pct_change(d['previous']['l_brdf_change'])} vs round {d['previous']['index']})"
@@ -269,6 +271,8 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
                         "per_material": list(metrics.get("per_material") or []),
                         "sparsification": metrics.get("sparsification")} if metrics else None,
             "behind_trivial": behind_trivial(metrics.get("test") or {}),
+            "untested": bool(metrics.get("test")) and not metrics.get("per_material"),
+            "first_test_at": FIRST_TEST_AT,
             "previous": None,
             "by_family": _by_family(list(metrics.get("per_material") or [])),
             "history": _history(s, camp.id),

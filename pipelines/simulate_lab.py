@@ -58,14 +58,14 @@ def simulate_lab(cat: Catalog, library: str | Path, *, campaign: str | None = No
     summary = LabSummary(campaign=name, requested=codes)
     if not codes:
         return summary
-    with open(manifest, newline="", encoding="utf-8") as fh:
+    with open(manifest, newline="", encoding="utf-8-sig") as fh:
         rows = {(r.get("code") or "").strip(): r for r in csv.DictReader(fh)}
     missing = [c for c in codes if c not in rows or not (rows[c].get("maps") or "").strip()]
     if missing:
         raise UmatError(f"{manifest}: no maps for {len(missing)} requested material(s): {', '.join(missing)}; "
                         f"nothing was imported")
     paths = [manifest.parent / rows[c]["maps"].strip() for c in codes]
-    result = import_measurements(cat, paths, manifest=manifest, instrument=INSTRUMENT, actor=actor)
+    result = import_measurements(cat, paths, manifest=manifest, codes=codes, instrument=INSTRUMENT, actor=actor)
     summary.imported = list(result.added)
     summary.already_measured = list(result.present)
     return summary

@@ -6,8 +6,11 @@
         thumbs/{code}.png scan | σ_BRDF map of each pick
         report.html, report.json
 
-`runs_dir` is `X.runs/` beside the SQLite file `X.db`, else `./umat-al.runs`; the environment
-variable UMAT_AL_RUNS overrides both.  The store names files by hash without a suffix, so the
+A round's Checkpoint row points at its `model/` folder; `model_weights` says which file in it
+holds the weights the row's sha256 names (what `umat-al fsck` checks, beside the store).
+
+`runs_dir` is the catalog's runs folder (`Catalog.runs`: UMAT_AL_RUNS, else the folder recorded
+at `umat-al init`, else `X.runs/` beside the SQLite file `X.db`, else `./umat-al.runs`).  The store names files by hash without a suffix, so the
 image readers (which go by suffix) get symbolic links `data/scans/{code}.tif` → store file.
 Every name built from a campaign name or a code goes through `catalog.names.safe_child`, so
 none lands outside its folder.
@@ -18,10 +21,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from sqlalchemy.engine import make_url
+from sqlalchemy import select
 
 from catalog.db import Catalog
-from catalog.models import Measurement, Scan
+from catalog.fsck import Outside
+from catalog.models import Checkpoint, Measurement, Round, Scan
 from catalog.names import safe_child
 from umat_al.errors import UmatError
 
@@ -32,14 +36,7 @@ DATA = "data"
 
 def runs_dir(cat: Catalog) -> Path:
     """The folder that holds every campaign's round directories."""
-    if os.environ.get("UMAT_AL_RUNS"):
-        return Path(os.environ["UMAT_AL_RUNS"])
-    url = make_url(cat.url)
-    database = url.database or ""
-    if url.get_backend_name() == "sqlite" and database not in ("", ":memory:") \
-            and not database.startswith("file:"):
-        return Path(database).with_suffix(".runs")
-    return Path("umat-al.runs")
+    return cat.runs
 
 
 def round_dir(cat: Catalog, campaign: str, index: int) -> Path:
@@ -52,6 +49,32 @@ def model_dir(cat: Catalog, campaign: str, index: int) -> Path:
 
 def thumb_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
     return safe_child(round_dir(cat, campaign, index) / THUMBS, f"{code}.png")
+
+
+def model_weights(cat: Catalog) -> list[Outside]:
+    """Where the generator weights of every round's model live, and their sha256 (what `fsck` checks):
+    `RUN/checkpoints/NAME/generator.safetensors`, NAME the checkpoint the round loaded."""
+    with cat.session() as s:
+        used = select(Round.checkpoint_id).where(Round.checkpoint_id.is_not(None))
+        rows = s.execute(select(Checkpoint.id, Checkpoint.path, Checkpoint.sha256, Checkpoint.config)
+                         .where(Checkpoint.id.in_(used), Checkpoint.sha256.is_not(None))
+                         .order_by(Checkpoint.id)).all()
+    if not rows:
+        return []
+    from umat_al.checkpoint import BEST, CHECKPOINTS, GENERATOR_FILE, LATEST
+
+    def pointer(root: Path, name: str) -> str | None:
+        try:
+            return (root / name).read_text().strip() or None
+        except OSError:
+            return None
+
+    weights = []
+    for ck_id, run, sha, config in rows:
+        root = Path(run) / CHECKPOINTS
+        name = (config or {}).get("checkpoint") or pointer(root, BEST) or pointer(root, LATEST) or LATEST
+        weights.append(Outside(root / name / GENERATOR_FILE, sha, f"checkpoints.sha256 id={ck_id}"))
+    return weights
 
 
 def _link(target: Path, link: Path) -> Path:

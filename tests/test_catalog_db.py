@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sqlite3
 import subprocess
 import sys
 from datetime import datetime, timedelta, timezone
@@ -19,6 +20,7 @@ from catalog.models import (FAMILIES, Base, Campaign, Checkpoint, Event, Family,
                             Scan, add_family, get_family)
 
 REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.both_backends
 
 
 def _counts(catalog: Catalog) -> dict[str, int]:
@@ -79,6 +81,7 @@ def test_nothing_happens_at_import(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.sqlite_only
 def test_sqlite_runs_in_wal_with_foreign_keys_and_busy_timeout(catalog):
     with catalog.engine.connect() as conn:
         assert conn.execute(text("PRAGMA journal_mode")).scalar_one() == "wal"
@@ -87,7 +90,7 @@ def test_sqlite_runs_in_wal_with_foreign_keys_and_busy_timeout(catalog):
 
 
 def test_foreign_keys_are_enforced(catalog):
-    with pytest.raises(IntegrityError, match="FOREIGN KEY"):
+    with pytest.raises(IntegrityError, match="(?i)foreign key"):
         with catalog.session() as s:
             s.add(Material(code="orphan", family_id=9999))
     assert _counts(catalog)["materials"] == 0
@@ -262,3 +265,115 @@ def test_aware_datetimes_compare_in_sql_across_timezones(catalog):
         expired = select(Campaign.name).where(Campaign.lease_expires_at < datetime(2024, 5, 1, 14, 1, tzinfo=paris))
         live = select(Campaign.name).where(Campaign.lease_expires_at < datetime(2024, 5, 1, 13, 59, tzinfo=paris))
         assert s.scalars(expired).all() == ["lab"] and s.scalars(live).all() == []
+
+
+# --- two writers ------------------------------------------------------------------------------
+
+WRITER = """
+import sys, time
+from pathlib import Path
+from sqlalchemy import select
+from catalog.db import open_catalog
+from catalog.models import Family
+
+url, mine, other = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+while sys.argv[4] == "second" and not other.exists():
+    time.sleep(0.02)
+with open_catalog(url) as cat, cat.transaction("writer") as tx:
+    # read, check, write: the documented pattern (FOR UPDATE: PostgreSQL's row lock; on SQLite
+    # the transaction holds the write lock from its first statement)
+    family = tx.session.scalar(select(Family).where(Family.name == "satin").with_for_update())
+    seen = family.group
+    mine.write_text(seen)
+    time.sleep(1.0 if sys.argv[4] == "first" else 0)
+    family.group = seen + "+"
+print(seen)
+"""
+
+
+def test_two_writers_that_read_check_and_write_the_same_row_lose_no_update(catalog, tmp_path):
+    """The second writer starts while the first sits between its read and its write: it waits
+    for the first to commit and reads what it wrote (before BEGIN IMMEDIATE, SQLite let it read
+    the old value and overwrite the first writer's update)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    marks = [tmp_path / "first.read", tmp_path / "second.read"]
+    procs = [subprocess.Popen([sys.executable, "-c", WRITER, catalog.url, str(marks[i]), str(marks[0]), role],
+                              env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i, role in enumerate(("first", "second"))]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert [out.strip() for out, _ in outs] == ["woven", "woven+"]
+    with catalog.session() as s:
+        assert s.scalar(select(Family.group).where(Family.name == "satin")) == "woven++"
+
+
+# --- --db targets that cannot work: one line, a non-zero exit, nothing created ------------------
+
+def _cli(*args: str):
+    from typer.testing import CliRunner
+
+    from umat_al.cli import app
+
+    return CliRunner().invoke(app, list(args))
+
+
+@pytest.mark.parametrize("url, says", [
+    ("foo://lab:SECRET@db.example/umat", "unknown database type 'foo'"),
+    ("postgresql+psycopg2://lab:SECRET@db.example/umat", "the database driver 'psycopg2' is not installed; "
+                                                         "pip install -e '.[postgres]'"),
+    ("mysql://lab:SECRET@db.example/umat", "the database driver 'MySQLdb' is not installed"),
+    ("://lab:SECRET@db.example/umat", "not a database URL"),
+])
+@pytest.mark.parametrize("command", ["init", "status", "materials"])
+def test_an_unusable_db_url_is_one_line_naming_it_without_its_password(url, says, command, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    r = _cli(command, "--db", url)
+    assert r.exit_code == 3, r.output
+    (line,) = r.output.strip().splitlines()
+    assert line.startswith("error: ") and says in line, line
+    assert "SECRET" not in line and "lab:***@db.example" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_postgresql_without_psycopg_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # as if the [postgres] extra were not installed
+    monkeypatch.chdir(tmp_path)
+    r = _cli("status", "--db", "postgresql://lab:SECRET@db.example/umat")
+    assert r.exit_code == 3, r.output
+    assert r.output.strip() == ("error: postgresql://lab:***@db.example/umat: the database driver 'psycopg' "
+                                "is not installed; pip install -e '.[postgres]' (psycopg 3), and use "
+                                "postgresql://USER@HOST/DB")
+
+
+def _damage(db: Path, tables: tuple[str, ...] | None) -> None:
+    """Overwrite the root pages of `tables` (None: every page but the header's) with junk."""
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    page = con.execute("PRAGMA page_size").fetchone()[0]
+    roots = [r for (r,) in con.execute("SELECT rootpage FROM sqlite_master WHERE type = 'table' AND name IN "
+                                       f"({', '.join('?' * len(tables))})", tables)] if tables else None
+    con.close()
+    data = bytearray(db.read_bytes())
+    for number in roots or range(2, len(data) // page + 1):
+        data[(number - 1) * page:number * page] = b"\xab" * page
+    if roots is None:
+        data[100:page] = b"\xab" * (page - 100)  # page 1 past the 100-byte header: the schema itself
+    db.write_bytes(bytes(data))
+
+
+@pytest.mark.sqlite_only
+@pytest.mark.parametrize("tables", [("materials", "families"), None], ids=["tables", "all-but-header"])
+@pytest.mark.parametrize("command", ["status", "materials"])
+def test_a_damaged_sqlite_file_is_one_line_naming_it(catalog, tables, command):
+    db = Path(catalog.url.removeprefix("sqlite:///"))
+    with catalog.session() as s:
+        for i in range(300):
+            s.add(Material(code=f"M{i:04d}", family=get_family(s, "satin"), notes="x" * 200))
+    catalog.close()
+    _damage(db, tables)
+    before = db.read_bytes()
+    r = _cli(command, "--db", str(db))
+    assert r.exit_code == 3, r.output
+    (line,) = r.output.strip().splitlines()
+    assert line.startswith(f"error: {db}: ") and "malformed" in line, line
+    assert db.read_bytes() == before

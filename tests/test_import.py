@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import threading
+import time
 
 import pytest
 from sqlalchemy import func, select
@@ -14,6 +16,7 @@ from catalog.models import Event, Material, Measurement, Scan
 from umat_al.cli import app
 
 runner = CliRunner()
+pytestmark = pytest.mark.both_backends
 
 
 @pytest.fixture(scope="module")
@@ -29,15 +32,21 @@ def cli(*args, db):
 
 
 def counts(db):
-    with open_catalog(str(db)).session() as s:
+    with open_catalog(str(db)) as cat, cat.session() as s:
         return {m.__name__: s.scalar(select(func.count()).select_from(m)) for m in (Material, Scan, Measurement, Event)}
 
 
 @pytest.fixture
-def db(tmp_path):
-    path = tmp_path / "lab.db"
-    assert cli("init", db=path).exit_code == 0
-    return path
+def db(db_url, tmp_path):
+    """An initialised catalog's URL; its store is tmp_path/lab.store, recorded by init."""
+    r = cli("init", "--store", str(tmp_path / "lab.store"), "--runs", str(tmp_path / "lab.runs"), db=db_url)
+    assert r.exit_code == 0, r.output
+    return db_url
+
+
+@pytest.fixture
+def store(db, tmp_path):
+    return tmp_path / "lab.store"
 
 
 def test_import_scans_from_manifest_then_status(db, library):
@@ -51,14 +60,14 @@ def test_import_scans_from_manifest_then_status(db, library):
     assert len(rows) == 14 and all(row["materials"] == 2 and row["labeled"] == 0 for row in rows)
 
 
-def test_reimport_is_a_no_op(db, library):
+def test_reimport_is_a_no_op(db, store, library):
     assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
     before = counts(db)
-    store = sorted(p.name for p in (db.parent / "lab.store").rglob("*") if p.is_file())
+    files = sorted(p.name for p in store.rglob("*") if p.is_file())
     r = cli("import", "scans", "--manifest", str(library), db=db)
     assert r.exit_code == 0 and "0 added, 28 already present" in r.output
     assert counts(db) == before
-    assert sorted(p.name for p in (db.parent / "lab.store").rglob("*") if p.is_file()) == store
+    assert sorted(p.name for p in store.rglob("*") if p.is_file()) == files
 
 
 def test_import_measurements_marks_labeled(db, library):
@@ -141,12 +150,65 @@ def test_split_is_stable_across_imports(db, library):
     assert all(after[c] == s for c, s in first.items())
 
 
-def test_fsck_clean_then_detects_damage(db, library):
+def test_fsck_clean_then_detects_damage(db, store, library):
     assert cli("import", "scans", "--manifest", str(library), db=db).exit_code == 0
     r = cli("fsck", db=db)
     assert r.exit_code == 0 and "0 missing, 0 corrupt" in r.output
-    victim = next(p for p in (db.parent / "lab.store").rglob("*") if p.is_file())
+    victim = next(p for p in store.rglob("*") if p.is_file() and ".tmp" not in p.parts)
     victim.write_bytes(b"damaged")
     r = cli("fsck", db=db)
     assert r.exit_code == 1 and "1 corrupt" in r.output
     assert victim.read_bytes() == b"damaged"  # fsck changes nothing
+
+
+def test_two_imports_of_one_folder_at_once_add_each_scan_once(db, library, tmp_path, monkeypatch):
+    """B starts while A is inside its transaction (its rows flushed, not committed): B waits for
+    A (SQLite: A's write lock; PostgreSQL: A's uncommitted codes), then finds every scan already
+    present.  Before, B died on an IntegrityError."""
+    from pipelines import importing
+
+    folder = tmp_path / "satins"
+    folder.mkdir()
+    rows = list(csv.DictReader(open(library)))[:4]
+    for row in rows:
+        (folder / f"{row['code']}.tif").write_bytes((library.parent / row["scan"]).read_bytes())
+    a_inside, b_at_its_transaction = threading.Event(), threading.Event()
+    real_splits, real_stage = importing.assign_splits, importing._stage
+
+    def splits(session, materials):  # A, between its flush and its commit
+        if threading.current_thread().name == "A":
+            a_inside.set()
+            assert b_at_its_transaction.wait(120)
+            time.sleep(0.5)  # B now waits on A
+        return real_splits(session, materials)
+
+    def stage(tx, files, kind):
+        if threading.current_thread().name == "B":
+            b_at_its_transaction.set()
+        return real_stage(tx, files, kind)
+
+    monkeypatch.setattr(importing, "assign_splits", splits)
+    monkeypatch.setattr(importing, "_stage", stage)
+    results: dict[str, object] = {}
+
+    def run():
+        try:
+            with open_catalog(db) as cat:
+                results[threading.current_thread().name] = importing.import_scans(cat, [folder], family="satin")
+        except BaseException as e:  # noqa: BLE001 - asserted below
+            results[threading.current_thread().name] = e
+
+    a = threading.Thread(target=run, name="A")
+    a.start()
+    assert a_inside.wait(120)
+    b = threading.Thread(target=run, name="B")
+    b.start()
+    a.join(300)
+    b.join(300)
+    codes = sorted(row["code"] for row in rows)
+    assert sorted(results["A"].added) == codes, results
+    assert (results["B"].added, sorted(results["B"].present)) == ([], codes), results
+    c = counts(db)
+    assert (c["Material"], c["Scan"]) == (4, 4)
+    r = cli("import", "scans", str(folder), "--family", "satin", db=db)
+    assert r.exit_code == 0 and "scans: 0 added, 4 already present, 0 rejected" in r.output

@@ -299,3 +299,51 @@ def test_write_maps_refuses_an_invalid_stack(tmp_path):
     with pytest.raises(BadMaps, match="m.exr"):
         mapio.write_maps(tmp_path / "m.exr", bad)
     assert list(tmp_path.iterdir()) == []
+
+
+# -- decompression bombs and libtiff's error floods -----------------------------------------------
+
+def test_huge_dimensions_are_refused_before_decoding(tmp_path, monkeypatch):
+    from test_import_bad_input import huge_png
+
+    path = huge_png(tmp_path / "bomb.png", 30000)  # 2.6 MB claiming 30000² 16-bit RGB
+    assert path.stat().st_size < 3_000_000
+
+    def must_not_decode(inp, path, kind="float"):
+        raise AssertionError(f"{path} was decoded")
+
+    monkeypatch.setattr(io, "pixels", must_not_decode)
+    with pytest.raises(ImageTooLarge) as err:
+        io.read_scan(path)
+    assert str(path) in str(err.value) and "30000x30000 pixels x 3 channels" in str(err.value)
+    assert "10.8 GB decoded" in str(err.value) and io.MAX_BYTES_ENV in str(err.value)
+
+
+def test_decoded_bytes_limit_applies_to_maps_and_is_configurable(tmp_path, monkeypatch):
+    (path,) = mapio.write_maps(tmp_path / "m.exr", good_stack(32, 32))  # 32² x 5 channels x 4 bytes = 20480
+    monkeypatch.setenv(io.MAX_BYTES_ENV, "20000")
+    with pytest.raises(ImageTooLarge, match="m.exr: 32x32 pixels x 5 channels would take"):
+        mapio.read_maps(path)
+    monkeypatch.setenv(io.MAX_BYTES_ENV, "20480")
+    assert mapio.read_maps(path).size == (32, 32)
+    monkeypatch.setenv(io.MAX_BYTES_ENV, "4 GB")
+    with pytest.raises(UmatError, match="UMAT_AL_MAX_BYTES='4 GB' is not a whole number of bytes"):
+        io.read_scan(path)
+
+
+def test_a_header_only_tiff_gives_one_short_line(tmp_path):
+    from test_import_bad_input import header_only_tiff
+
+    path = header_only_tiff(tmp_path / "hdr.tif", 4000, 4000)  # libtiff: one "read error" per strip
+    with pytest.raises(UnreadableImage) as err:
+        io.read_scan(path)
+    message = str(err.value)
+    assert "\n" not in message and len(message) < len(str(path)) + 400, len(message)
+    assert message.startswith(f"{path}: pixel data is truncated or corrupt") and "(and 3999 more like it)" in message
+
+
+def test_one_line_keeps_each_kind_of_line_once_and_is_short():
+    flood = "\n".join(f"strip {i}: read error at {i * 7}" for i in range(4000)) + "\nPNG library error\n"
+    assert io._one_line(flood) == "strip 0: read error at 0 (and 3999 more like it); PNG library error"
+    long = io._one_line("; ".join(f"distinct line {chr(65 + i % 26) * 5}" for i in range(100)))
+    assert len(long) == io.MAX_ERROR_CHARS and long.endswith("…")

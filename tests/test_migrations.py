@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import shutil
 import sqlite3
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -15,21 +17,42 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Column, Integer, MetaData, inspect, select, text
+from sqlalchemy.orm import Session
 
-from catalog.db import (MIGRATIONS, _check_schema, alembic_config, init_catalog, open_catalog,
-                        upgrade)
+from catalog.db import (MIGRATIONS, _check_schema, alembic_config, init_catalog, make_engine,
+                        open_catalog, upgrade)
 from catalog.errors import CatalogUnavailable, NotInitialised, UnknownRevision
-from catalog.models import Base, Family
+from catalog.models import Base, Family, Material
 
 REPO = Path(__file__).resolve().parents[1]
+HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
+pytestmark = pytest.mark.both_backends
+
+PG_SCHEMA = """
+SELECT 'column', table_name || '.' || column_name, data_type || ' ' || is_nullable
+  FROM information_schema.columns WHERE table_schema = 'public'
+UNION ALL SELECT 'index', indexname, indexdef FROM pg_indexes WHERE schemaname = 'public'
+UNION ALL SELECT 'constraint', conname, pg_get_constraintdef(oid) FROM pg_constraint
+  WHERE connamespace = 'public'::regnamespace
+UNION ALL SELECT 'trigger', tgname, pg_get_triggerdef(oid) FROM pg_trigger WHERE NOT tgisinternal
+UNION ALL SELECT 'function', proname, prosrc FROM pg_proc WHERE pronamespace = 'public'::regnamespace
+"""
 
 
-def _schema(url_path: Path) -> list[tuple]:
-    con = sqlite3.connect(url_path)
+def _schema(url: str) -> list[tuple]:
+    """Every table, column, index, constraint and trigger of the database, as sortable rows."""
+    engine = make_engine(url)
     try:
-        return sorted(con.execute("SELECT type, name, sql FROM sqlite_master").fetchall(), key=str)
+        with engine.connect() as conn:
+            sql = "SELECT type, name, sql FROM sqlite_master" if conn.dialect.name == "sqlite" else PG_SCHEMA
+            return sorted((tuple(row) for row in conn.execute(text(sql))), key=str)
     finally:
-        con.close()
+        engine.dispose()
+
+
+def _init(url: str, folder: Path, name: str = "catalog"):
+    """init_catalog with the store and runs in `folder` (on PostgreSQL the default is the cwd)."""
+    return init_catalog(url, folder / f"{name}.store", folder / f"{name}.runs")
 
 
 def test_revisions_form_one_chain():
@@ -73,15 +96,14 @@ def test_alembic_check_finds_no_pending_operations(catalog):
         command.check(alembic_config(conn))
 
 
-def test_upgrade_is_idempotent(tmp_path):
-    db = tmp_path / "c.db"
-    init_catalog(str(db)).close()
-    before = _schema(db)
-    cat = init_catalog(str(db))
+def test_upgrade_is_idempotent(db_url, tmp_path):
+    _init(db_url, tmp_path).close()
+    before = _schema(db_url)
+    cat = _init(db_url, tmp_path)
     with cat.session() as s:
         assert len(s.scalars(select(Family)).all()) == 14
     cat.close()
-    assert _schema(db) == before
+    assert _schema(db_url) == before
 
 
 def test_downgrade_to_base_then_upgrade(catalog):
@@ -108,71 +130,130 @@ def test_unknown_revision_is_refused_by_open_and_init(catalog):
         assert "upgrade UMat-AL" in str(info.value)
 
 
-def _scripts_with_second_revision(tmp_path: Path, body: str = "pass") -> Path:
+def _scripts_with_next_revision(tmp_path: Path, body: str = "pass") -> Path:
+    """A copy of the migrations with one more revision, 9999, after HEAD."""
     scripts = tmp_path / "migrations"
     shutil.copytree(MIGRATIONS, scripts, ignore=shutil.ignore_patterns("__pycache__"))
-    (scripts / "versions" / "0002_next.py").write_text(
+    (scripts / "versions" / "9999_next.py").write_text(
         'import sqlalchemy as sa\nfrom alembic import op\n\n'
-        'revision = "0002"\ndown_revision = "0001"\nbranch_labels = None\ndepends_on = None\n\n'
+        f'revision = "9999"\ndown_revision = "{HEAD}"\nbranch_labels = None\ndepends_on = None\n\n'
         f"def upgrade():\n    {body}\n\n\ndef downgrade():\n    pass\n")
     return scripts
 
 
 def test_database_behind_head_asks_for_init(catalog, tmp_path):
-    scripts = _scripts_with_second_revision(tmp_path)
-    with pytest.raises(UnknownRevision, match=r"0001.*behind.*0002.*umat-al init"):
+    scripts = _scripts_with_next_revision(tmp_path)
+    with pytest.raises(UnknownRevision, match=rf"{HEAD}.*behind.*9999.*umat-al init"):
         _check_schema(catalog.engine, catalog.url, script_location=scripts)
     _check_schema(catalog.engine, catalog.url, script_location=scripts, behind_ok=True)
 
 
 def test_database_from_newer_code_is_unknown(catalog, tmp_path):
-    scripts = _scripts_with_second_revision(tmp_path)
+    scripts = _scripts_with_next_revision(tmp_path)
     with catalog.engine.begin() as conn:
         command.upgrade(alembic_config(conn, script_location=scripts), "head")
     db = catalog.url.removeprefix("sqlite:///")
     catalog.close()
-    with pytest.raises(UnknownRevision, match="'0002'.*does not know"):
+    with pytest.raises(UnknownRevision, match="'9999'.*does not know"):
         open_catalog(db)
 
 
 def test_failed_upgrade_changes_nothing(catalog, tmp_path):
-    scripts = _scripts_with_second_revision(
+    scripts = _scripts_with_next_revision(
         tmp_path, 'op.create_table("half", sa.Column("id", sa.Integer)); '
                   'op.add_column("materials", sa.Column("colour", sa.Text)); raise RuntimeError("mid-way")')
-    before = _schema(Path(catalog.url.removeprefix("sqlite:///")))
+    before = _schema(catalog.url)
     with pytest.raises(RuntimeError, match="mid-way"):
         upgrade(catalog.url, script_location=scripts)
-    assert _schema(Path(catalog.url.removeprefix("sqlite:///"))) == before
-    assert catalog.revision() == "0001"
+    assert _schema(catalog.url) == before
+    assert catalog.revision() == HEAD
 
 
-def test_first_init_is_atomic(tmp_path):
-    scripts = _scripts_with_second_revision(tmp_path, 'raise RuntimeError("mid-way")')
-    url = f"sqlite:///{tmp_path / 'fresh.db'}"
+def test_first_init_is_atomic(db_url, tmp_path):
+    scripts = _scripts_with_next_revision(tmp_path, 'raise RuntimeError("mid-way")')
     with pytest.raises(RuntimeError, match="mid-way"):
-        upgrade(url, script_location=scripts)
-    assert [row[1] for row in _schema(tmp_path / "fresh.db")] == []  # not even 0001 stayed
+        upgrade(db_url, script_location=scripts)
+    assert [row[1] for row in _schema(db_url)] == []  # not even 0001 stayed
 
 
-def test_concurrent_inits_both_succeed(tmp_path):
-    db = str(tmp_path / "race.db")
+def test_concurrent_inits_all_succeed(db_url, tmp_path):
+    """Three inits of one empty database at once: the migration runs once, the others wait for it
+    (without the migration lock, PostgreSQL's losers die on a UniqueViolation)."""
     errors: list[BaseException] = []
+    start = threading.Barrier(3)
 
     def init():
         try:
-            init_catalog(db).close()
+            start.wait()
+            _init(db_url, tmp_path).close()
         except BaseException as e:  # noqa: BLE001 - collected and asserted below
             errors.append(e)
 
-    threads = [threading.Thread(target=init) for _ in range(3)]
+    threads = [threading.Thread(target=init, daemon=True) for _ in range(3)]
     for t in threads:
         t.start()
     for t in threads:
-        t.join()
+        t.join(timeout=60)
+    assert not any(t.is_alive() for t in threads), "an init is stuck"
     assert errors == []
-    cat = open_catalog(db)
+    cat = open_catalog(db_url)
     with cat.session() as s:
         assert len(s.scalars(select(Family)).all()) == 14
+    assert cat.revision() == HEAD and cat.store.root == tmp_path / "catalog.store"
+    cat.close()
+
+
+def test_two_init_commands_at_once_both_succeed(db_url, tmp_path):
+    """Two processes: the loser of the race waits for the winner's migration (it used to die on
+    a UniqueViolation traceback on PostgreSQL)."""
+    exe = Path(sys.executable).with_name("umat-al")
+    args = [str(exe), "init", "--db", db_url, "--store", str(tmp_path / "s"), "--runs", str(tmp_path / "r")]
+    procs = [subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert all(out.startswith("catalog ready: ") and not err for out, err in outs), outs
+    with open_catalog(db_url) as cat:
+        assert cat.revision() == HEAD
+
+
+def test_a_0001_catalog_upgrades_keeping_its_rows_and_records_its_folders(db_url, tmp_path, monkeypatch):
+    """A catalog from before the record (revision 0001) is asked to upgrade; `init` upgrades it
+    and records the folders it used until then: the defaults, beside the SQLite file or in the
+    directory init runs in."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("UMAT_AL_STORE", raising=False)
+    monkeypatch.delenv("UMAT_AL_RUNS", raising=False)
+    upgrade(db_url, revision="0001")
+    engine = make_engine(db_url)
+    with Session(engine) as s, s.begin():
+        family = s.scalar(select(Family).where(Family.name == "satin"))
+        s.add(Material(code="S0001", family=family, split="test"))
+    engine.dispose()
+    with pytest.raises(UnknownRevision, match=rf"0001, behind this UMat-AL's {HEAD}; run `umat-al init`"):
+        open_catalog(db_url)
+    init_catalog(db_url).close()
+    cat = open_catalog(db_url)
+    sqlite = db_url.startswith("sqlite")
+    assert cat.revision() == HEAD
+    assert cat.store.root == tmp_path / ("catalog.store" if sqlite else "umat-al.store")
+    assert cat.runs == tmp_path / ("catalog.runs" if sqlite else "umat-al.runs")
+    assert cat.store.root.is_absolute() and cat.store.root.is_dir()
+    with cat.session() as s:
+        assert s.execute(select(Material.code, Material.split)).all() == [("S0001", "test")]
+    cat.close()
+
+
+def test_a_catalog_that_records_no_folders_uses_the_defaults(db_url, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("UMAT_AL_STORE", raising=False)
+    monkeypatch.delenv("UMAT_AL_RUNS", raising=False)
+    upgrade(db_url)  # the schema as the alembic command line makes it: no folders recorded
+    cat = open_catalog(db_url)
+    sqlite = db_url.startswith("sqlite")
+    assert cat.recorded == {}
+    assert cat.store.root.absolute() == tmp_path / ("catalog.store" if sqlite else "umat-al.store")
+    assert cat.runs.absolute() == tmp_path / ("catalog.runs" if sqlite else "umat-al.runs")
     cat.close()
 
 
@@ -195,14 +276,14 @@ def test_init_creates_parent_directories_and_store(tmp_path):
     open_catalog(str(db)).close()
 
 
-def test_repo_alembic_ini_drives_the_same_migrations(tmp_path):
+def test_repo_alembic_ini_drives_the_same_migrations(db_url):
     config = Config(REPO / "alembic.ini")
     config.attributes["configure_logger"] = False
-    config.set_main_option("sqlalchemy.url", f"sqlite:///{tmp_path / 'cli.db'}")
+    config.set_main_option("sqlalchemy.url", db_url.replace("%", "%%"))
     assert Path(ScriptDirectory.from_config(config).dir).resolve() == MIGRATIONS.resolve()
     command.upgrade(config, "head")
     command.check(config)
-    open_catalog(str(tmp_path / "cli.db")).close()
+    open_catalog(db_url).close()
 
 
 def test_offline_sql_includes_triggers_and_seeds():

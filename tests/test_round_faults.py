@@ -4,7 +4,7 @@ Every test starts from a copy of one prepared catalog: a cold start whose 12 req
 measured, so the next `round run` trains round 1 (10 steps, a checkpoint every 5), evaluates,
 scores the 12 unlabelled pool scans (commits of 5) and selects.  `UMAT_AL_PAUSE` makes the
 subprocess stop at a known point (after the first training segment, after the first scoring
-batch) so the kill lands there.
+batch) so the kill lands there.  Each test runs on SQLite and on PostgreSQL (conftest.py).
 """
 
 from __future__ import annotations
@@ -14,22 +14,22 @@ import signal
 import socket
 import time
 from datetime import datetime, timedelta, timezone
-from pathlib import Path
 
 import pytest
 from sqlalchemy import func, select
 
 from catalog.models import Campaign, Checkpoint, Event, Round, Score, Selection
-from test_rounds import cli, clone, counts, library, make_lab, one_torch_thread, umat_al  # noqa: F401 (fixtures)
+from test_rounds import (cli, clone, counts, library, make_lab, one_torch_thread, round_folder,  # noqa: F401
+                         umat_al)
 
-ROUND1 = Path("lab.runs/lab/round-1")
+pytestmark = pytest.mark.both_backends
 
 
 @pytest.fixture(scope="module")
-def prepared(tmp_path_factory, library):  # noqa: F811
-    """A folder holding lab.db/.store/.runs: round 0 (cold start, 50%) done collecting labels."""
+def prepared(tmp_path_factory, library, backend):  # noqa: F811
+    """A folder holding lab.db (or lab.url)/.store/.runs: round 0 (cold start, 50%) done collecting labels."""
     folder = tmp_path_factory.mktemp("prepared")
-    cat = make_lab(folder, library, budgets=(50, 100), steps=10,
+    cat = make_lab(folder, library, backend, budgets=(50, 100), steps=10,
                    settings={"train": {"batch": 2, "patch": 32, "ckpt_every": 5, "log_every": 5,
                                        "baseline": True}, "samples": 2})
     assert cli(cat, "round", "run").exit_code == 0
@@ -39,8 +39,8 @@ def prepared(tmp_path_factory, library):  # noqa: F811
 
 
 @pytest.fixture
-def lab(prepared, tmp_path):
-    cat = clone(prepared, tmp_path)
+def lab(prepared, tmp_path, backend):
+    cat = clone(prepared, tmp_path, backend)
     yield cat
     cat.close()
 
@@ -79,9 +79,8 @@ def finished_round1(cat) -> Round:
 
 
 def test_sigkill_during_training_resumes_from_the_last_checkpoint(lab):
-    root = Path(lab.url.removeprefix("sqlite:///")).parent
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "train:120"})
-    wait_for("the first checkpoint", (root / ROUND1 / "model/checkpoints/LATEST").is_file, proc)
+    wait_for("the first checkpoint", (round_folder(lab, 1) / "model/checkpoints/LATEST").is_file, proc)
     kill(proc)
     with lab.session() as s:
         assert s.scalar(select(Round.state).where(Round.index == 1)) == "training"
@@ -119,11 +118,11 @@ def test_sigkill_during_scoring_leaves_no_duplicate_rows(lab):
 
 
 def test_a_corrupt_checkpoint_is_moved_aside_and_the_model_retrained(lab):
-    root = Path(lab.url.removeprefix("sqlite:///")).parent
+    checkpoints = round_folder(lab, 1) / "model/checkpoints"
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "train:120"})
-    wait_for("the first checkpoint", (root / ROUND1 / "model/checkpoints/LATEST").is_file, proc)
+    wait_for("the first checkpoint", (checkpoints / "LATEST").is_file, proc)
     kill(proc)
-    latest = root / ROUND1 / "model/checkpoints" / (root / ROUND1 / "model/checkpoints/LATEST").read_text().strip()
+    latest = checkpoints / (checkpoints / "LATEST").read_text().strip()
     weights = latest / "generator.safetensors"
     weights.chmod(0o644)
     weights.write_bytes(b"not a safetensors file")
@@ -131,16 +130,15 @@ def test_a_corrupt_checkpoint_is_moved_aside_and_the_model_retrained(lab):
     assert r.exit_code == 0, r.output
     assert "corrupt" in r.output and "training again from scratch" in r.output
     finished_round1(lab)
-    moved = list((root / ROUND1).glob("model.bad-*"))
+    moved = list(round_folder(lab, 1).glob("model.bad-*"))
     assert len(moved) == 1 and (moved[0] / "checkpoints").is_dir()  # kept, not deleted
 
 
 def test_a_model_missing_after_training_is_retrained_cleanly(lab):
-    root = Path(lab.url.removeprefix("sqlite:///")).parent
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "score:120"})
     wait_for("the first batch of scores", lambda: n_scores(lab) >= 5, proc)
     kill(proc)
-    shutil.rmtree(root / ROUND1 / "model")
+    shutil.rmtree(round_folder(lab, 1) / "model")
     r = cli(lab, "round", "run")
     assert r.exit_code == 0, r.output
     assert "model unusable" in r.output and "retraining" in r.output

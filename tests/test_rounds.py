@@ -1,7 +1,8 @@
 """Rounds end to end on a 64² synthetic library: cold start, training, scoring, selecting, done.
 
 The helpers at the top (`library`, `make_lab`, `cli`, `counts`, …) are shared with
-test_round_faults.py and test_worklist_cli.py, which import them from here.
+test_round_faults.py and test_worklist_cli.py, which import them from here.  Every test that
+takes `backend` runs on SQLite and on PostgreSQL (conftest.py).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import pytest
 from sqlalchemy import func, select, update
 from typer.testing import CliRunner
 
-from catalog.db import Catalog, init_catalog
+from catalog.db import Catalog, init_catalog, open_catalog
 from catalog.models import (Campaign, Checkpoint, Event, Family, Material, Measurement, Round, Score,
                             Selection)
 from pipelines.campaigns import create_campaign
@@ -27,6 +28,7 @@ from umat_al.cli import app
 from umat_al.errors import UmatError
 
 runner = CliRunner()
+pytestmark = pytest.mark.both_backends
 #: Small and fast: tiny model, 4 MC samples, 32 px patches, L1-only training (the GAN is
 #: trained by the whole-campaign test only).
 FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 5,
@@ -64,11 +66,15 @@ def manifest_rows(library: Path) -> dict[str, dict]:
         return {r["code"]: r for r in csv.DictReader(fh)}
 
 
-def make_lab(tmp_path: Path, library: Path, *, budgets=(25, 50, 100), strategy="sigma_brdf", steps=10,
-             measured_pool: tuple[str, ...] = (), **campaign) -> Catalog:
-    """A catalog with the library's scans, one material of each TEST_FAMILIES in the test split
-    (measured: what every round is evaluated on), and campaign `lab`."""
-    cat = init_catalog(str(tmp_path / "lab.db"), tmp_path / "lab.store")
+def make_lab(tmp_path: Path, library: Path, backend=None, *, budgets=(25, 50, 100), strategy="sigma_brdf",
+             steps=10, measured_pool: tuple[str, ...] = (), **campaign) -> Catalog:
+    """A catalog (tmp_path/lab.db, or a new database of `backend`; store and runs in tmp_path)
+    with the library's scans, one material of each TEST_FAMILIES in the test split (measured:
+    what every round is evaluated on), and campaign `lab`."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    url = backend.new(tmp_path, "lab") if backend is not None else f"sqlite:///{tmp_path / 'lab.db'}"
+    (tmp_path / "lab.url").write_text(url)
+    cat = init_catalog(url, tmp_path / "lab.store", tmp_path / "lab.runs")
     import_scans(cat, manifest=library / "manifest.csv")
     rows = manifest_rows(library)
     test = [next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES]
@@ -80,16 +86,21 @@ def make_lab(tmp_path: Path, library: Path, *, budgets=(25, 50, 100), strategy="
     return cat
 
 
-def clone(prepared: Path, into: Path) -> Catalog:
-    """A copy of the lab (database, store, runs) that make_lab put in `prepared`, opened."""
-    from catalog.db import open_catalog
+def clone(prepared: Path, into: Path, backend=None) -> Catalog:
+    """A copy of the lab (database, store, runs) that make_lab put in `prepared`, opened.
 
-    for name in ("lab.db", "lab.db-wal", "lab.db-shm", "lab.store", "lab.runs"):
+    A SQLite copy finds its own store and runs (recorded beside the file); a PostgreSQL copy
+    records them again (`init --store --runs`)."""
+    for name in ("lab.store", "lab.runs"):
         if (prepared / name).is_dir():
             shutil.copytree(prepared / name, into / name, symlinks=True)
-        elif (prepared / name).exists():
-            shutil.copy2(prepared / name, into / name)
-    return open_catalog(str(into / "lab.db"), into / "lab.store")
+    url = (prepared / "lab.url").read_text()
+    if backend is None or backend.server is None:
+        for suffix in ("", "-wal", "-shm"):
+            if Path(f"{url.removeprefix('sqlite:///')}{suffix}").exists():
+                shutil.copy2(f"{url.removeprefix('sqlite:///')}{suffix}", into / f"lab.db{suffix}")
+        return open_catalog(str(into / "lab.db"))
+    return init_catalog(backend.server.database(template=url), into / "lab.store", into / "lab.runs")
 
 
 def measure(cat: Catalog, library: Path, codes) -> None:
@@ -101,6 +112,13 @@ def measure(cat: Catalog, library: Path, codes) -> None:
 
 def db_args(cat: Catalog) -> list[str]:
     return ["--db", cat.url.removeprefix("sqlite:///"), "--store", str(cat.store.root)]
+
+
+def round_folder(cat: Catalog, index: int) -> Path:
+    """runs/lab/round-INDEX of the lab."""
+    from pipelines.workspace import round_dir
+
+    return round_dir(cat, "lab", index)
 
 
 def cli(cat: Catalog, *args: str):
@@ -144,8 +162,8 @@ def split_test_codes(cat: Catalog) -> set[str]:
 
 # --- cold start ----------------------------------------------------------------------------------
 
-def test_cold_start_requests_a_random_pick_stratified_by_family(tmp_path, library):
-    cat = make_lab(tmp_path, library)
+def test_cold_start_requests_a_random_pick_stratified_by_family(tmp_path, library, backend):
+    cat = make_lab(tmp_path, library, backend)
     r = cli(cat, "round", "run")
     assert r.exit_code == 0, r.output
     assert "waiting for 6 measurement(s)" in r.output  # 25% of the 24 pool materials
@@ -157,27 +175,27 @@ def test_cold_start_requests_a_random_pick_stratified_by_family(tmp_path, librar
         assert s.scalar(select(func.count()).select_from(Checkpoint)) == 0  # no model for a cold start
 
 
-def test_cold_start_counts_what_is_already_measured(tmp_path, library):
+def test_cold_start_counts_what_is_already_measured(tmp_path, library, backend):
     rows = manifest_rows(library)
     pre = [c for c in sorted(rows) if rows[c]["family"] in ("pile", "rib")][:4]  # both of pile and rib
-    cat = make_lab(tmp_path, library, measured_pool=tuple(pre))
+    cat = make_lab(tmp_path, library, backend, measured_pool=tuple(pre))
     assert cli(cat, "round", "run").exit_code == 0
     picks = selections(cat, 0)
     assert len(picks) == 2  # 6 needed, 4 measured
     assert not {fam for _, _, fam, _ in picks} & {"pile", "rib"}
 
 
-def test_cold_start_is_seeded(tmp_path, library):
-    a = make_lab(tmp_path / "a", library)
-    b = make_lab(tmp_path / "b", library)
+def test_cold_start_is_seeded(tmp_path, library, backend):
+    a = make_lab(tmp_path / "a", library, backend)
+    b = make_lab(tmp_path / "b", library, backend)
     assert cli(a, "round", "run").exit_code == 0 and cli(b, "round", "run").exit_code == 0
     assert selections(a) == selections(b)
 
 
-def test_enough_labels_skips_the_cold_start(tmp_path, library):
+def test_enough_labels_skips_the_cold_start(tmp_path, library, backend):
     rows = manifest_rows(library)
     pool = sorted(set(rows) - {next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES})
-    cat = make_lab(tmp_path, library, budgets=(25, 100), steps=2, measured_pool=tuple(pool[:6]))
+    cat = make_lab(tmp_path, library, backend, budgets=(25, 100), steps=2, measured_pool=tuple(pool[:6]))
     r = cli(cat, "round", "run", "--json")
     assert r.exit_code == 0, r.output
     states = round_states(cat)
@@ -200,8 +218,8 @@ def drive(cat: Catalog, library: Path, *, limit: int = 12) -> list[str]:
     raise AssertionError(f"campaign not finished after {limit} rounds: {round_states(cat)}")
 
 
-def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, library):
-    cat = make_lab(tmp_path, library, settings=GAN)
+def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, library, backend):
+    cat = make_lab(tmp_path, library, backend, settings=GAN)
     drive(cat, library)
     assert round_states(cat) == [(0, "cold_start", "done", 25.0), (1, "sigma_brdf", "done", 25.0),
                                  (2, "sigma_brdf", "done", 50.0), (3, "sigma_brdf", "done", 100.0)]
@@ -237,10 +255,10 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
 
 
 @pytest.fixture(scope="module")
-def round1(tmp_path_factory, library) -> Path:
+def round1(tmp_path_factory, library, backend) -> Path:
     """A lab whose round 1 (trained on the 6 cold-start picks) awaits its 6 requests."""
     folder = tmp_path_factory.mktemp("round1")
-    cat = make_lab(folder, library)
+    cat = make_lab(folder, library, backend)
     assert cli(cat, "round", "run").exit_code == 0  # the cold start
     assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
     r = cli(cat, "round", "run")  # round 1 trains, scores, selects
@@ -250,7 +268,7 @@ def round1(tmp_path_factory, library) -> Path:
     return folder
 
 
-def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, library):
+def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, library, backend):
     """Round.metrics["test"] holds the trivial predictor's metrics (recomputed here from the
     library's maps of the round's training set), the skill and how well σ_BRDF tracks the error;
     `round run` warns exactly when the skill is not positive."""
@@ -261,7 +279,7 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
     from umat_al import mapio
     from umat_al.metrics import QUALITY_KEYS, table2, trivial_maps
 
-    cat = clone(round1, tmp_path)
+    cat = clone(round1, tmp_path, backend)
     with cat.session() as s:
         r1 = s.scalar(select(Round).where(Round.index == 1))
         metrics, data = r1.metrics, Path(r1.checkpoint.path).parent / "data"
@@ -308,8 +326,8 @@ def test_the_warning_names_each_metric_behind_the_trivial_predictor(skills, name
         assert warning is None
 
 
-def test_selection_follows_the_strategy(round1, tmp_path):
-    cat = clone(round1, tmp_path)
+def test_selection_follows_the_strategy(round1, tmp_path, backend):
+    cat = clone(round1, tmp_path, backend)
     with cat.session() as s:
         r1 = s.scalar(select(Round).where(Round.index == 1))
         sigma = {sc.scan.material.code: sc.sigma_brdf for sc in r1.scores}
@@ -321,8 +339,8 @@ def test_selection_follows_the_strategy(round1, tmp_path):
     assert reasons[5].endswith("6th highest of 18 unmeasured")
 
 
-def test_run_twice_does_nothing_twice(round1, tmp_path):
-    cat = clone(round1, tmp_path)
+def test_run_twice_does_nothing_twice(round1, tmp_path, backend):
+    cat = clone(round1, tmp_path, backend)
     before = counts(cat)
     for _ in range(2):
         again = cli(cat, "round", "run")
@@ -333,8 +351,8 @@ def test_run_twice_does_nothing_twice(round1, tmp_path):
         assert s.scalar(select(Campaign.lease_holder)) is None
 
 
-def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library):
-    cat = make_lab(tmp_path, library)
+def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library, backend):
+    cat = make_lab(tmp_path, library, backend)
     assert cli(cat, "round", "run").exit_code == 0
     skipped = selections(cat, 0)[0][1]
     assert cli(cat, "skip", skipped, "--reason", "too stiff for the holder").exit_code == 0
@@ -349,8 +367,9 @@ def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library):
     assert skipped not in {c for _, c, _, _ in picks}
 
 
-def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library):
-    cat = make_lab(tmp_path, library, budgets=(25, 100), steps=5, warm_start=True)
+@pytest.mark.sqlite_only  # what it checks is the training's starting weights, not the catalog
+def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library, backend):
+    cat = make_lab(tmp_path, library, backend, budgets=(25, 100), steps=5, warm_start=True)
     drive(cat, library)
     with cat.session() as s:
         r1, r2 = (s.scalar(select(Round).where(Round.index == i)) for i in (1, 2))
@@ -373,15 +392,15 @@ def test_a_rounds_steps_grow_with_its_materials_within_floor_and_cap():
     assert round_steps(Campaign(name="c", steps=77, settings={"epochs": 0}), 400, 16) == 77  # a fixed count
 
 
-def test_a_validation_carve_out_too_large_is_refused_before_training(tmp_path, library):
-    cat = make_lab(tmp_path, library, budgets=(25, 100), settings={"val_min": 50})
+def test_a_validation_carve_out_too_large_is_refused_before_training(tmp_path, library, backend):
+    cat = make_lab(tmp_path, library, backend, budgets=(25, 100), settings={"val_min": 50})
     first = cli(cat, "round", "run")  # cold start: asks for labels, trains nothing
     assert first.exit_code == 0, first.output
     assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
     r = cli(cat, "round", "run")
     assert r.exit_code != 0 and "campaign lab: a validation carve-out of 50 materials does not fit 6 measured " \
         "ones" in r.output
-    assert not (tmp_path / "lab.runs" / "lab" / "round-1" / "model").exists()
+    assert not (round_folder(cat, 1) / "model").exists()
 
 
 def test_set_parses_settings_and_refuses_unknown_ones():

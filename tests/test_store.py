@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 
 import pytest
 
-from catalog.errors import StoreCorrupt
+from catalog.errors import StoreCorrupt, StoreWriteFailed
 from catalog.store import CHUNK, Store, sha256_file
 
 
@@ -71,9 +72,26 @@ def test_failed_write_leaves_nothing_behind(store, monkeypatch):
         raise OSError(5, "I/O error")
 
     monkeypatch.setattr(os, "fsync", no_fsync)
-    with pytest.raises(OSError, match="I/O error"):
+    with pytest.raises(StoreWriteFailed, match="I/O error"):
         store.put_bytes(b"never lands")
     monkeypatch.undo()
+    assert _all_files(store) == []
+
+
+def test_a_full_disk_is_one_line_naming_the_file(store, tmp_path, monkeypatch):
+    src = tmp_path / "scan.tif"
+    src.write_bytes(b"x" * (3 * CHUNK))
+
+    def full(fd):  # where delayed allocation reports it: the flush to disk
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(StoreWriteFailed) as err:
+        store.put_file(src)
+    monkeypatch.undo()
+    message = str(err.value)
+    assert "\n" not in message and "no space left on device" in message and str(src) in message
+    assert message.startswith(str(store.root / ".tmp" / "put-")) and err.value.exit_code == 74
     assert _all_files(store) == []
 
 

@@ -12,7 +12,7 @@ class UnreadableImage(UmatError):
 
 
 class ImageTooLarge(UnreadableImage):
-    """An image has more pixels than the configured limit (decompression-bomb guard)."""
+    """An image has more pixels, or would take more bytes decoded, than the configured limits (decompression bombs)."""
 
 
 class BadMaps(UmatError):

@@ -31,12 +31,18 @@ Channels: 1 (grayscale) and 2 are refused; RGBA drops alpha (colour as stored, n
 EXR scans need R, G, B channels.
 Float scans must be finite and in [0,1].  TIFF/JPEG Orientation tags are not applied.
 
+Decompression bombs are refused from the header, before any pixel is decoded: more than
+`UMAT_AL_MAX_PIXELS` pixels (default 32768²), or more than `UMAT_AL_MAX_BYTES` bytes once decoded
+(width × height × channels × 4, the float32 the readers produce; default 4 GiB, a 1000-PPI A4 scan
+is 1.2 GB), since a small file can claim a huge image (a 2.6 MB PNG of 30000² pixels).
+
 Map stacks on disk are `umat_al.mapio`.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import struct
 import tempfile
@@ -53,6 +59,12 @@ from umat_al.errors import ImageTooLarge, UmatError, UnreadableImage, Unwritable
 
 DEFAULT_MAX_PIXELS: int = 32768 * 32768
 MAX_PIXELS_ENV = "UMAT_AL_MAX_PIXELS"
+DEFAULT_MAX_BYTES: int = 4 << 30
+MAX_BYTES_ENV = "UMAT_AL_MAX_BYTES"
+#: Bytes per channel of a decoded image: the readers hand back float32 (or narrower) arrays.
+DECODED_CHANNEL_BYTES = 4
+#: The longest OIIO error text quoted in a message (libtiff can say one line per strip).
+MAX_ERROR_CHARS = 300
 
 FORMATS = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".exr": "openexr"}
 _BITS = {"tiff": (8, 16), "png": (8, 16), "jpeg": (8,), "openexr": (16, 32)}
@@ -158,21 +170,41 @@ def _ppi(spec: oiio.ImageSpec) -> float | None:
 
 # -- reading --------------------------------------------------------------------------------------
 
-def pixel_limit(max_pixels: int | None) -> int:
-    if max_pixels is not None:
-        return int(max_pixels)
-    env = os.environ.get(MAX_PIXELS_ENV, "").strip()
-    if not env:
-        return DEFAULT_MAX_PIXELS
+def _limit(given: int | None, env: str, default: int, unit: str) -> int:
+    if given is not None:
+        return int(given)
+    value = os.environ.get(env, "").strip()
+    if not value:
+        return default
     try:
-        return int(env)
+        return int(value)
     except ValueError:
-        raise UmatError(f"{MAX_PIXELS_ENV}={env!r} is not a whole number of pixels") from None
+        raise UmatError(f"{env}={value!r} is not a whole number of {unit}") from None
 
 
-def _one_line(message: str) -> str:
-    """OIIO's errors, which can span lines, as one line for the CLI."""
-    return "; ".join(line.strip() for line in message.splitlines() if line.strip())
+def pixel_limit(max_pixels: int | None) -> int:
+    """The most pixels an image may have: `max_pixels`, else $UMAT_AL_MAX_PIXELS, else 32768²."""
+    return _limit(max_pixels, MAX_PIXELS_ENV, DEFAULT_MAX_PIXELS, "pixels")
+
+
+def byte_limit(max_bytes: int | None = None) -> int:
+    """The most bytes an image may take decoded: `max_bytes`, else $UMAT_AL_MAX_BYTES, else 4 GiB."""
+    return _limit(max_bytes, MAX_BYTES_ENV, DEFAULT_MAX_BYTES, "bytes")
+
+
+def _one_line(message: str, *, limit: int = MAX_ERROR_CHARS) -> str:
+    """OIIO's errors as one short line for the CLI: each kind of line once (lines that differ only in
+    their numbers, like libtiff's one per strip, are one kind, with a count), at most `limit` characters."""
+    kinds: dict[str, list] = {}
+    for line in message.splitlines():
+        if line := line.strip():
+            kinds.setdefault(re.sub(r"\d+", "#", line), [line, 0])[1] += 1
+    text = "; ".join(first if n == 1 else f"{first} (and {n - 1} more like it)" for first, n in kinds.values())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _gb(n: int) -> str:
+    return f"{n / 1e9:.3g} GB"
 
 
 def _check_file(path: Path) -> None:
@@ -186,7 +218,8 @@ def _check_file(path: Path) -> None:
 
 @contextmanager
 def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
-    """Open `path` with OIIO, refusing it from the header alone if it has more than `limit` pixels."""
+    """Open `path` with OIIO, refusing it from the header alone if it has more than `limit` pixels
+    or would take more than `byte_limit()` bytes decoded."""
     _check_file(path)
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not multiplied by alpha
@@ -198,6 +231,11 @@ def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
         if spec.width * spec.height > limit:
             raise ImageTooLarge(f"{path}: {spec.width}x{spec.height} = {spec.width * spec.height} pixels is over "
                                 f"the limit of {limit} (raise it with {MAX_PIXELS_ENV} or max_pixels=)")
+        decoded, most = spec.width * spec.height * spec.nchannels * DECODED_CHANNEL_BYTES, byte_limit()
+        if decoded > most:
+            raise ImageTooLarge(f"{path}: {spec.width}x{spec.height} pixels x {spec.nchannels} channels would take "
+                                f"{_gb(decoded)} decoded, over the limit of {_gb(most)}; refused before "
+                                f"decoding (raise it with {MAX_BYTES_ENV}=BYTES)")
         yield inp
     finally:
         inp.close()

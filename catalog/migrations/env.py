@@ -2,6 +2,7 @@
 
 The connection comes from `config.attributes["connection"]` (how catalog/db.py runs
 migrations), else a URL from `config.attributes["url"]`, `sqlalchemy.url`, or UMAT_AL_DB.
+Online migrations take `lock_migrations` first: two processes never migrate at once.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from logging.config import fileConfig
 
 from alembic import context
 
-from catalog.db import make_engine, resolve_url
+from catalog.db import lock_migrations, make_engine, resolve_url
 from catalog.models import Base, UtcDateTime
 
 config = context.config
@@ -45,6 +46,7 @@ def run_migrations_offline() -> None:
 def _run(connection, **extra) -> None:
     context.configure(connection=connection, **OPTIONS, **extra)
     with context.begin_transaction():
+        lock_migrations(connection)
         context.run_migrations()
 
 
@@ -53,10 +55,10 @@ def run_migrations_online() -> None:
     if connection is not None:
         _run(connection)
         return
-    engine = make_engine(_url(), atomic_ddl=True)
+    engine = make_engine(_url(), immediate=True)
     try:
         with engine.connect() as connection:
-            # atomic_ddl makes SQLite DDL transactional: one transaction for the whole upgrade
+            # immediate makes SQLite DDL transactional: one transaction for the whole upgrade
             _run(connection, transactional_ddl=True)
     finally:
         engine.dispose()

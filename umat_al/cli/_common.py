@@ -18,12 +18,12 @@ err_console = Console(stderr=True)
 DbOption = Annotated[
     Optional[str],
     typer.Option("--db", envvar="UMAT_AL_DB",
-                 help="SQLAlchemy URL or SQLite file path [default: ./umat-al.db]"),
+                 help="SQLite file path, or a URL: postgresql://USER@HOST/DB (default: ./umat-al.db)."),
 ]
 StoreOption = Annotated[
     Optional[str],
     typer.Option("--store", envvar="UMAT_AL_STORE",
-                 help="File store directory [default: beside the SQLite file, NAME.store/]"),
+                 help="File store directory (default: the one `umat-al init` recorded)."),
 ]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")]
 

@@ -24,15 +24,28 @@ Manifest = Annotated[Optional[Path], typer.Option("--manifest", help="CSV with c
 
 @app.command()
 @user_errors
-def init(db: DbOption = None, store: StoreOption = None) -> None:
-    """Create the catalog, or upgrade it to the latest schema.
+def init(db: DbOption = None,
+         store: Annotated[Optional[str], typer.Option(
+             "--store", envvar="UMAT_AL_STORE",
+             help="File store directory, recorded in the catalog for every user (default: the one recorded, "
+                  "else NAME.store/ beside the SQLite file, else ./umat-al.store).")] = None,
+         runs: Annotated[Optional[str], typer.Option(
+             "--runs", envvar="UMAT_AL_RUNS",
+             help="Folder of the rounds' models and reports, recorded like --store (default: the one "
+                  "recorded, else NAME.runs/ beside the SQLite file, else ./umat-al.runs).")] = None,
+         ) -> None:
+    """Create the catalog, or upgrade it to the latest schema; record where its store and runs folder are.
 
-    Example: umat-al init --db lab.db
+    Every later command of every user uses the recorded folders (absolute paths) unless told
+    otherwise (--store, UMAT_AL_STORE, UMAT_AL_RUNS); run init again with --store/--runs to move them.
+
+    Example: umat-al init --db postgresql://lab@db/umat --store /srv/umat-al/store --runs /srv/umat-al/runs
     """
     from catalog.db import init_catalog, shown
 
-    cat = init_catalog(db, store)
-    console.print(f"catalog ready: {shown(cat.url)}  (store: {cat.store.root})")
+    cat = init_catalog(db, store, runs)
+    console.print(f"catalog ready: {shown(cat.url)}  (store: {cat.store.root.absolute()}, "
+                  f"runs: {cat.runs.absolute()})", highlight=False, soft_wrap=True)
 
 
 def _progress(total: int, what: str) -> Progress:
@@ -172,27 +185,45 @@ def status(db: DbOption = None, store: StoreOption = None, as_json: JsonOption =
 
 @app.command()
 @user_errors
-def fsck(db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
-    """Check that every stored file the catalog references exists with the right hash. Changes nothing.
+def fsck(repair: Annotated[bool, typer.Option(
+             "--repair", help="Remove the temp files that killed writes left in the store.")] = False,
+         db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
+    """Check that every file the catalog points to exists with the right hash: stored scans, maps and
+    σ maps, and the rounds' model weights in the runs folder.  Changes nothing, unless --repair.
 
+    Exits 1 when a file is missing or corrupt.
     Example: umat-al fsck
     """
     from catalog.db import open_catalog
     from catalog.fsck import fsck as run
+    from catalog.store import TEMP_DIR
+    from pipelines.workspace import model_weights
 
-    report = run(open_catalog(db, store))
+    cat = open_catalog(db, store)
+    report = run(cat, outside=model_weights(cat), repair=repair)
     problems = len(report.missing) + len(report.corrupt)
     if as_json:
         console.print_json(json.dumps({"checked": report.checked, "missing": report.missing,
-                                       "corrupt": report.corrupt, "orphans": report.orphans}))
+                                       "corrupt": report.corrupt, "orphans": report.orphans,
+                                       "temp_files": [str(p) for p in report.temp_files],
+                                       "stale_temp_files": [str(p) for p in report.stale_temp_files],
+                                       "removed": [str(p) for p in report.removed]}))
     else:
         console.print(f"checked {report.checked} files: {len(report.missing)} missing, "
                       f"{len(report.corrupt)} corrupt, {len(report.orphans)} orphans")
         for label, items in (("missing", report.missing), ("corrupt", report.corrupt)):
             for item in items:
-                console.print(f"  {label}: {item}")
+                console.print(f"  {label}: {item}", markup=False)
         for sha in report.orphans:
             console.print(f"  orphan (not referenced, left in place): {sha}")
+        stale, live = len(report.stale_temp_files), len(report.temp_files) - len(report.stale_temp_files)
+        if report.removed:
+            console.print(f"  removed {len(report.removed)} temp files left by interrupted writes")
+        elif stale:
+            console.print(f"  {stale} temp files left by interrupted writes in {cat.store.root / TEMP_DIR} "
+                          f"(`umat-al fsck --repair` removes them)", markup=False)
+        if live:
+            console.print(f"  {live} temp files of a write in progress (left alone)")
     if problems:
         raise typer.Exit(1)
 
