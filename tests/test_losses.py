@@ -122,7 +122,7 @@ def test_render_loss_is_the_l_brdf_metric():
 def test_render_loss_has_finite_gradients_where_prediction_and_target_agree():
     target = maps(seed=2)
     pred = target.clone().requires_grad_(True)
-    assert float(render_loss(pred, target)) == pytest.approx(0.1, abs=1e-4)
+    assert float(render_loss(pred, target).detach()) == pytest.approx(0.1, abs=1e-4)
     render_loss(pred, target).backward()
     assert torch.isfinite(pred.grad).all()
 
