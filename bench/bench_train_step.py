@@ -6,7 +6,8 @@
 Per preset, in the layout training uses (`train.MEMORY_FORMAT`), alternating so that load that
 comes and goes hits every variant, the mean seconds of `umat_al.train.train_step` for
 - L1: the per-map L1 terms only (the recipe's warm-up, `l1_warmup`);
-- L1+render: with the rendered L_BRDF term too (a round's step, `pipelines.recipe.ROUND_TRAIN`);
+- L1+render: with the rendered L_BRDF term too, on the recipe's drawn pairs (a round's step,
+  `pipelines.recipe.ROUND_TRAIN`);
 - sharpen: every loss, the discriminator stepped on one step in `--d-every` (the recipe's
   last phase; the mean over a whole cycle of d-every steps);
 - full: every loss and a D step on every step (the paper's step);
@@ -46,7 +47,7 @@ def cycle_seconds(preset: str, *, b: int, side: int, cycles: int, d_every: int |
     D = build_discriminator(preset).train().to(memory_format=MEMORY_FORMAT)
     opt_g = torch.optim.AdamW(G.parameters(), lr=2e-4)
     opt_d = torch.optim.AdamW(D.parameters(), lr=2e-4)
-    full = LossConfig(render=render)
+    full = LossConfig(render=render, render_pairs=ROUND_TRAIN["losses"]["render_pairs"])
     l1 = dataclasses.replace(full, adv=0.0, style=0.0, freq=0.0)
     rng = torch.Generator().manual_seed(0)
     x, y = batch(b, side)
