@@ -30,8 +30,8 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
 #: the second half of the steps kept (over 2 validation materials, step 43 of 432 looked best).
 #: Augmentation keeps the scanner's lamp where it is (light from +Y): crops and left-right mirrors.
 #: The paper's adversarial, style and frequency terms are there to sharpen (train.l1_warmup=0.8
-#: adds them over the last fifth; the D and the adversarial term on every d_every-th step, which
-#: keeps that phase's steps within 1.5x an L1 step, bench/bench_train_step.py); in a round's budget
+#: adds them over the last fifth; the D and the adversarial term on every d_every-th step: that
+#: phase's steps cost 1.55x an L1 step, bench/bench_train_step.py); in a round's budget
 #: they did not make the maps better (docs/learning.md), so they are off.
 ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
                                "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 5,
