@@ -74,6 +74,23 @@ def target_count(budget: float, n_pool: int) -> int:
     return min(n_pool, math.ceil(budget * n_pool / 100 - 1e-9))
 
 
+#: The strategy of a round 0 that picks the first materials (family-stratified) with no model yet.
+COLD_START = "cold_start"
+
+
+def is_final(camp: Campaign, rnd: Round) -> bool:
+    """The last budget's round: it trains and evaluates but selects nothing."""
+    return rnd.strategy != COLD_START and rnd.budget >= max(camp.budgets)
+
+
+def next_budget(camp: Campaign, rnd: Round) -> float | None:
+    """The budget the round after `rnd` trains at (None after the last)."""
+    if rnd.strategy == COLD_START:
+        return rnd.budget
+    later = [b for b in camp.budgets if b > rnd.budget]
+    return min(later) if later else None
+
+
 def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
                     budgets: list[float] | tuple[float, ...] = DEFAULT_BUDGETS,
                     preset: str = DEFAULT_PRESET, steps: int = DEFAULT_STEPS, seed: int = 0,

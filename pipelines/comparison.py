@@ -28,7 +28,7 @@ from catalog.models import Campaign, Material, Round, Selection
 from catalog.names import safe_child
 from pipelines import plots
 from pipelines.report import dump_json, fmt, render
-from pipelines.rounds import COLD_START
+from pipelines.campaigns import COLD_START
 from pipelines.seed_stats import (bootstrap_mean, excludes_zero, finite, match_share, over_seeds,
                                   paired_differences, t_interval)
 from pipelines.shared_models import reused

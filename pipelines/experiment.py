@@ -41,10 +41,10 @@ from catalog.errors import BadName
 from catalog.names import check_campaign_name
 from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
-from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign
+from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign, is_final
 from pipelines.comparison import METHOD, Unit, write_report
 from pipelines.importing import import_measurements, import_scans
-from pipelines.rounds import COLD_START, run as run_rounds
+from pipelines.rounds import run as run_rounds
 from pipelines.simulate_lab import simulate_lab
 from umat_al.errors import BadManifest, UmatError
 from umat_al.strategies import STRATEGIES, get_strategy
@@ -283,8 +283,7 @@ def _finished(cat: Catalog, name: str) -> bool:
     with cat.session() as s:
         camp = s.scalar(select(Campaign).where(Campaign.name == name))
         last = s.scalar(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index.desc()).limit(1))
-        return bool(last and last.state == "done" and last.strategy != COLD_START
-                    and last.budget >= max(camp.budgets))
+        return bool(last and last.state == "done" and is_final(camp, last))
 
 
 # --- driving the rounds ----------------------------------------------------------------------------

@@ -29,9 +29,8 @@ from catalog.db import Catalog, shown
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from catalog.names import safe_child
 from pipelines import plots
-from pipelines.campaigns import get_campaign, pool
+from pipelines.campaigns import COLD_START, get_campaign, next_budget, pool
 from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
-from pipelines.rounds import COLD_START, next_budget
 from pipelines.workspace import round_dir
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes

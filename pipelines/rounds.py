@@ -34,11 +34,11 @@ from sqlalchemy import select, update
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines import jobs, lease as leases
-from pipelines.campaigns import current_round, get_campaign, pool, target_count
+from pipelines.campaigns import COLD_START, current_round, get_campaign, is_final, next_budget, pool, target_count
+from pipelines.report import write_round_report
 from pipelines.workspace import round_dir, thumb_path
 from umat_al.errors import UmatError
 
-COLD_START = "cold_start"
 #: A run takes a handful of steps per round; far more means a step that does not advance.
 MAX_STEPS = 100
 
@@ -59,19 +59,6 @@ class RunResult:
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
-
-
-def is_final(camp: Campaign, rnd: Round) -> bool:
-    """The last budget's round: it trains and evaluates but selects nothing."""
-    return rnd.strategy != COLD_START and rnd.budget >= max(camp.budgets)
-
-
-def next_budget(camp: Campaign, rnd: Round) -> float | None:
-    """The budget the round after `rnd` trains at (None after the last)."""
-    if rnd.strategy == COLD_START:
-        return rnd.budget
-    later = [b for b in camp.budgets if b > rnd.budget]
-    return min(later) if later else None
 
 
 def _first_round(cat: Catalog, step: jobs.Step) -> str:
@@ -139,8 +126,6 @@ def _report(cat: Catalog, step: jobs.Step, rnd: Round, reported: set[int]) -> st
             or (round_dir(cat, step.campaign, rnd.index) / "report.json").is_file():
         return None
     reported.add(rnd.id)
-    from pipelines.report import write_round_report
-
     path = write_round_report(cat, rnd.id)
     return f"report: {path}"
 

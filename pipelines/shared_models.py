@@ -33,8 +33,7 @@ from sqlalchemy import select
 from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Event, Material, Round, Selection
 from pipelines import lease as leases
-from pipelines.campaigns import pool, target_count
-from pipelines.rounds import COLD_START, next_budget
+from pipelines.campaigns import COLD_START, next_budget, pool, target_count
 from pipelines.workspace import model_dir, round_dir
 from umat_al.checkpoint import CHECKPOINTS
 from umat_al.checkpoint import find as find_checkpoint

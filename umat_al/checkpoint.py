@@ -39,6 +39,8 @@ GENERATOR_FILE = "generator.safetensors"
 DISCRIMINATOR_FILE = "discriminator.safetensors"
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
+#: A run directory's record of the codes it trained on and held out (written by umat_al.train).
+HELDOUT = "heldout.json"
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from umat_al.checkpoint import HELDOUT
 from umat_al.errors import UmatError
 from umat_al.io import atomic
 
@@ -277,7 +278,6 @@ def held_out_pairs(pairs: list, run_dir, *, codes_file=None) -> list:
     import json
     from pathlib import Path
 
-    from umat_al.train import HELDOUT
 
     path = Path(run_dir) / HELDOUT
     try:
@@ -311,7 +311,6 @@ def trivial_levels(pairs: list, run_dir) -> tuple[float, float] | None:
 
     from umat_al import mapio
     from umat_al.metrics import stack_means
-    from umat_al.train import HELDOUT
 
     path = Path(run_dir) / HELDOUT
     try:

@@ -36,6 +36,7 @@ from umat_al import checkpoint
 from umat_al.augment import Augment, AugmentConfig
 from umat_al.data import Pair, PairDataset, pairs_from_paths
 from umat_al.errors import RunConflict, UmatError
+from umat_al.infer import predict_tiled
 from umat_al.losses import LossConfig, discriminator_loss, generator_loss, l1_per_map
 
 #: Settings that change only how often a run reports or saves; a resume may change them.  `steps`
@@ -44,7 +45,6 @@ PROGRESS_ONLY = ("val_every", "ckpt_every", "log_every")
 SCHEDULES = ("constant", "cosine")
 #: What model selection may minimise: keys of `validate` (lower is better).
 SELECT_ON = ("l1", "l_brdf", "angular_deg", "l1_roughness", "l1_specular")
-HELDOUT = "heldout.json"
 #: Layout of the models and batches while training: channels-last convolutions are ~20% faster
 #: on CPU (oneDNN) for the tiny preset (bench/bench_train_step.py prints the ratio).
 MEMORY_FORMAT = torch.channels_last
@@ -249,7 +249,6 @@ def _set_rng_state(state: dict[str, Any], gens: dict[str, torch.Generator]) -> N
 def validate(model: torch.nn.Module, dataset: PairDataset, *, tile: int = 512) -> dict[str, float]:
     """Table-2 metrics of `model` on whole images, and `l1` (the sum of the per-map L1 terms, the
     objective's own measure), averaged over the pairs of `dataset`."""
-    from umat_al.infer import predict_tiled
     from umat_al.metrics import table2
 
     rows = []
@@ -328,7 +327,7 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     ckpt = _prepare_run(out, config, data, resume=resume)
     if ckpt is None and init is not None:
         ckpt = checkpoint.adopt(out, init)
-    checkpoint.write_json_atomic(out / HELDOUT, {"held_out": [p.code for p in val],
+    checkpoint.write_json_atomic(out / checkpoint.HELDOUT, {"held_out": [p.code for p in val],
                                                  "train": [p.code for p in pairs], "split": split})
     dataset = PairDataset(pairs)
     val_set = PairDataset(val) if val else None
