@@ -26,11 +26,13 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from catalog.names import check_campaign_name
 from pipelines.recipe import check_settings
 from umat_al.errors import UmatError
+from umat_al.sizes import PRESETS
 from umat_al.strategies import get_strategy
 
 DEFAULT_BUDGETS = (10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 #: tiny: on a CPU it learns more per minute than small (issue 8's measurements, docs/learning.md).
 DEFAULT_PRESET = "tiny"
+DEFAULT_STRATEGY = "sigma_brdf"
 #: The most steps a round trains; its budget is `epochs` over its materials (pipelines.recipe.DEFAULTS).
 DEFAULT_STEPS = 2000
 LABEL_MODES = ("catalog", "campaign")
@@ -91,14 +93,12 @@ def next_budget(camp: Campaign, rnd: Round) -> float | None:
     return min(later) if later else None
 
 
-def create_campaign(cat: Catalog, name: str, *, strategy: str = "sigma_brdf",
+def create_campaign(cat: Catalog, name: str, *, strategy: str = DEFAULT_STRATEGY,
                     budgets: list[float] | tuple[float, ...] = DEFAULT_BUDGETS,
                     preset: str = DEFAULT_PRESET, steps: int = DEFAULT_STEPS, seed: int = 0,
                     warm_start: bool = False, labels: str = "catalog",
                     settings: dict[str, Any] | None = None, actor: str = "cli") -> Campaign:
     """Add a campaign; every setting is checked first (nothing is written on an error)."""
-    from umat_al.model import PRESETS
-
     name = check_campaign_name(name.strip())  # it names the campaign's folder under the runs directory
     get_strategy(strategy)
     budgets = check_budgets(budgets)

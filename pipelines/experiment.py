@@ -41,13 +41,13 @@ from catalog.errors import BadName
 from catalog.names import check_campaign_name
 from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
-from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign, is_final
+from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign, is_final
 from pipelines.comparison import METHOD, Unit, write_report
 from pipelines.importing import import_measurements, import_scans
 from pipelines.rounds import run as run_rounds
 from pipelines.simulate_lab import simulate_lab
 from umat_al.errors import BadManifest, UmatError
-from umat_al.strategies import STRATEGIES, get_strategy
+from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES, get_strategy
 
 Log = Callable[[str], None]
 BASELINE = "random"
@@ -93,9 +93,8 @@ class ExperimentConfig:
     """Everything an experiment is run with (what `umat-al experiment` parses)."""
 
     library: Path
-    strategies: list[str] = field(default_factory=lambda: [METHOD, BASELINE, "sigma_normals", "sigma_rough",
-                                                           "sigma_spec"])
-    budgets: list[float] = field(default_factory=lambda: [10.0, 20.0, 40.0, 60.0, 80.0, 100.0])
+    strategies: list[str] = field(default_factory=lambda: list(PAPER_STRATEGIES))
+    budgets: list[float] = field(default_factory=lambda: list(DEFAULT_BUDGETS))
     preset: str = DEFAULT_PRESET
     steps: int | None = None
     seed: int = 0

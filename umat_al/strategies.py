@@ -214,6 +214,8 @@ class SigmaBrdfDiverse(Strategy):
 STRATEGIES: dict[str, type[Strategy]] = {
     cls.name: cls for cls in (SigmaBrdf, Random, SigmaNormals, SigmaRough, SigmaSpec, SigmaBrdfDiverse)
 }
+#: The five strategies of the paper's experiment (Fig. 5), the method first and its baseline second.
+PAPER_STRATEGIES = (SigmaBrdf.name, Random.name, SigmaNormals.name, SigmaRough.name, SigmaSpec.name)
 
 
 def get_strategy(name: str, *, seed: int = 0) -> Strategy:

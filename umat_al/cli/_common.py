@@ -11,6 +11,21 @@ from rich.markup import escape
 
 from catalog.errors import CatalogError
 from umat_al.errors import UmatError
+from umat_al.sizes import PRESETS
+
+
+def listed(names) -> str:
+    """'a, b or c': the choices a help text offers, from their registry."""
+    names = list(names)
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def budget_text(budgets) -> str:
+    """(10.0, 20.0) -> '10,20': budgets as --budgets takes them."""
+    return ",".join(f"{b:g}" for b in budgets)
+
+
+PRESET_HELP = f"Model size: {listed(PRESETS)}."
 
 console = Console()
 err_console = Console(stderr=True)

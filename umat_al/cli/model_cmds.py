@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from umat_al.cli import app
-from umat_al.cli._common import JsonOption, console, err_console, user_errors
+from umat_al.cli._common import PRESET_HELP, JsonOption, console, err_console, user_errors
 
 ModelOption = Annotated[Path, typer.Option("--model", help="Training run directory (umat-al train --out).")]
 
@@ -18,7 +18,7 @@ ModelOption = Annotated[Path, typer.Option("--model", help="Training run directo
 @user_errors
 def train(data_dir: Annotated[Path, typer.Argument(help="Library folder with manifest.csv.")],
           out: Annotated[Path, typer.Option("--out", help="Run directory to create (or continue with --resume).")],
-          preset: Annotated[str, typer.Option(help="Model size: tiny, small or paper.")] = "small",
+          preset: Annotated[str, typer.Option(help=PRESET_HELP)] = "small",
           steps: Annotated[int, typer.Option(min=1, help="Training steps (batches).")] = 2000,
           batch: Annotated[int, typer.Option(min=1, help="Patches per step.")] = 8,
           patch: Annotated[int, typer.Option(min=8, help="Side of the square training patches, px.")] = 128,

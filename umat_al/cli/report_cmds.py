@@ -8,9 +8,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS
+from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS
 from umat_al.cli import app
-from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
+                                 listed, user_errors)
+from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES
 
 
 @app.command()
@@ -61,11 +63,11 @@ def _settings(items: list[str]) -> dict:
 @user_errors
 def experiment(
     library: Annotated[Path, typer.Option("--library", help="Library folder (manifest.csv, scans/, maps/).")],
-    strategies: Annotated[str, typer.Option("--strategies", help="Comma-separated strategy names.")]
-    = "sigma_brdf,random,sigma_normals,sigma_rough,sigma_spec",
+    strategies: Annotated[str, typer.Option("--strategies", help=f"Comma-separated, of {listed(STRATEGIES)}.")]
+    = ",".join(PAPER_STRATEGIES),
     budgets: Annotated[str, typer.Option("--budgets", help="Increasing % of the pool to measure.")]
-    = "10,20,40,60,80,100",
-    preset: Annotated[str, typer.Option("--preset", help="Model preset: tiny, small, paper.")] = DEFAULT_PRESET,
+    = budget_text(DEFAULT_BUDGETS),
+    preset: Annotated[str, typer.Option("--preset", help=PRESET_HELP)] = DEFAULT_PRESET,
     steps: Annotated[Optional[int], typer.Option("--steps", help="The most training steps a round may take "
                                                  f"(default: {DEFAULT_STEPS}).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the cold start, training and random picks "

@@ -12,9 +12,11 @@ import typer
 from rich import box
 from rich.table import Column, Table
 
-from pipelines.campaigns import DEFAULT_PRESET, DEFAULT_STEPS
+from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, DEFAULT_STRATEGY
 from umat_al.cli import app
-from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
+                                 listed, user_errors)
+from umat_al.strategies import STRATEGIES
 
 campaigns = typer.Typer(help="Create and list active-learning campaigns.", no_args_is_help=True)
 rounds = typer.Typer(help="Run and inspect active-learning rounds.", no_args_is_help=True)
@@ -52,11 +54,10 @@ def _name(header: str, values: list[str]) -> Column:
 @user_errors
 def campaign_create(
     name: Annotated[str, typer.Argument(help="Campaign name (also its folder under the runs directory).")],
-    strategy: Annotated[str, typer.Option("--strategy", "-s", help="sigma_brdf, random, sigma_normals, "
-                                          "sigma_rough, sigma_spec or sigma_brdf_diverse.")] = "sigma_brdf",
+    strategy: Annotated[str, typer.Option("--strategy", "-s", help=f"{listed(STRATEGIES)}.")] = DEFAULT_STRATEGY,
     budgets: Annotated[str, typer.Option("--budgets", help="Labelled share of the pool per round, in %.")]
-    = "10,20,40,60,80,100",
-    preset: Annotated[str, typer.Option("--preset", help="Model size: tiny, small or paper.")] = DEFAULT_PRESET,
+    = budget_text(DEFAULT_BUDGETS),
+    preset: Annotated[str, typer.Option("--preset", help=PRESET_HELP)] = DEFAULT_PRESET,
     steps: Annotated[int, typer.Option("--steps", help="The most training steps a round may take; a round "
                                        "trains `epochs` passes over its materials (--set epochs=300, "
                                        "min_steps=200; epochs=0: exactly this many).")] = DEFAULT_STEPS,

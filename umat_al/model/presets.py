@@ -18,24 +18,9 @@ from torch import nn
 from umat_al.errors import UnknownPreset
 from umat_al.model.discriminator import UNetDiscriminator
 from umat_al.model.generator import Generator
+from umat_al.sizes import PRESETS
 
-PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "tiny": {
-        "generator": dict(widths=(8, 16, 32), attn_heads=1, attn_dim_head=8, attn_tokens=4, vit_dim=32,
-                          vit_depth=1, vit_heads=1, vit_dim_head=16, head_hidden=16),
-        "discriminator": dict(widths=(8, 16, 32)),
-    },
-    "small": {
-        "generator": dict(widths=(16, 32, 64, 128, 176), attn_heads=2, attn_dim_head=16, vit_dim=128,
-                          vit_depth=2, vit_heads=4, vit_dim_head=32, head_hidden=32),
-        "discriminator": dict(widths=(16, 32, 64, 128)),
-    },
-    "paper": {
-        "generator": dict(widths=(32, 64, 128, 192), attn_heads=4, attn_dim_head=32, vit_dim=96, vit_depth=2,
-                          vit_heads=4, vit_dim_head=24, head_hidden=64),
-        "discriminator": dict(widths=(32, 64, 128, 256)),
-    },
-}
+__all__ = ["PRESETS", "build_discriminator", "build_generator", "describe", "parameter_count"]
 
 
 def _preset(name: str, part: str) -> dict[str, Any]:
