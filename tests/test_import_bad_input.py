@@ -20,6 +20,7 @@ from umat_al import io
 from umat_al import mapio
 from umat_al.cli import app
 from umat_al.maps import MapStack
+from test_io_bad_input import oiio_write
 
 runner = CliRunner()
 pytestmark = pytest.mark.both_backends
@@ -311,19 +312,6 @@ def measurement_file_code_too_long(lib, rows):
 
 # -- more scans: damaged files, wrong formats, channels and values the importer refuses -----------
 
-def _oiio(path, pixels, fmt, **attrs):
-    import OpenImageIO as oiio
-
-    h, w, c = pixels.shape
-    spec = oiio.ImageSpec(w, h, c, fmt)
-    for k, v in attrs.items():
-        spec.attribute(k, v)
-    out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), spec), oiio.geterror()
-    assert out.write_image(pixels) and out.close()
-    return path
-
-
 def _cut(path, keep: float = 0.5):
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
@@ -343,7 +331,7 @@ def scan_truncated_exr(lib, rows):
 
 
 def scan_truncated_tiff_strips(lib, rows):  # its directory comes first: it opens, its pixels do not read
-    p = _oiio(lib / "scans" / "cut-0003.tif", np.zeros((64, 64, 3), np.uint16), "uint16", compression="none")
+    p = oiio_write(lib / "scans" / "cut-0003.tif", np.zeros((64, 64, 3), np.uint16), "uint16", compression="none")
     return _scan(_cut(p)), ("cut-0003.tif", "truncated")
 
 
@@ -392,30 +380,30 @@ def scan_text_file(lib, rows):
 
 
 def scan_bmp_named_png(lib, rows):
-    bmp = _oiio(lib / "real.bmp", np.zeros((16, 16, 3), np.uint8), "uint8")
+    bmp = oiio_write(lib / "real.bmp", np.zeros((16, 16, 3), np.uint8), "uint8")
     p = lib / "scans" / "fake-0001.png"
     p.write_bytes(bmp.read_bytes())
     return _scan(p), ("fake-0001.png", "bmp images are not supported")
 
 
 def scan_two_channels(lib, rows):
-    p = _oiio(lib / "scans" / "ya-0001.tif", np.zeros((16, 16, 2), np.uint16), "uint16")
+    p = oiio_write(lib / "scans" / "ya-0001.tif", np.zeros((16, 16, 2), np.uint16), "uint16")
     return _scan(p), ("ya-0001.tif", "2 channels")
 
 
 def scan_float_above_one(lib, rows):
-    p = _oiio(lib / "scans" / "hdr-0002.exr", 3 * rgb().transpose(1, 2, 0).copy(), "float")
+    p = oiio_write(lib / "scans" / "hdr-0002.exr", 3 * rgb().transpose(1, 2, 0).copy(), "float")
     return _scan(p), ("hdr-0002.exr", "expected [0, 1]")
 
 
 def scan_inf_exr(lib, rows):
     a = rgb().transpose(1, 2, 0).copy()
     a[0, 0, 0] = np.inf
-    return _scan(_oiio(lib / "scans" / "inf-0001.exr", a, "float")), ("inf-0001.exr", "NaN/Inf")
+    return _scan(oiio_write(lib / "scans" / "inf-0001.exr", a, "float")), ("inf-0001.exr", "NaN/Inf")
 
 
 def scan_gamma22_png(lib, rows):
-    p = _oiio(lib / "scans" / "g22-0001.png", np.zeros((16, 16, 3), np.uint8), "uint8",
+    p = oiio_write(lib / "scans" / "g22-0001.png", np.zeros((16, 16, 3), np.uint8), "uint8",
               **{"oiio:ColorSpace": "Gamma2.2"})
     return _scan(p), ("g22-0001.png", "colour space")
 
@@ -481,13 +469,13 @@ def measurement_normals_not_encoded(lib, rows):
     written = _per_map(lib, rows, 5, "raw_n")
     flat = np.zeros((64, 64, 3), np.uint16)
     flat[..., 2] = 65535  # n = (0,0,1) written raw instead of (n+1)/2
-    _oiio(written[0], flat, "uint16")
+    oiio_write(written[0], flat, "uint16")
     return ["measurements", str(written[0])], (written[0].name, "(n+1)/2")
 
 
 def measurement_maps_differ_in_size(lib, rows):
     written = _per_map(lib, rows, 6, "sizes")
-    _oiio(written[2], np.full((32, 32, 1), 30000, np.uint16), "uint16")
+    oiio_write(written[2], np.full((32, 32, 1), 30000, np.uint16), "uint16")
     return ["measurements", str(written[0])], (written[2].name, "is 32x32 but")
 
 

@@ -11,6 +11,7 @@ from umat_al import io
 from umat_al import mapio
 from umat_al.errors import BadMaps, ImageTooLarge
 from umat_al.maps import CHANNELS, MapStack
+from test_io_bad_input import oiio_write
 
 # Largest error a round trip may show, by how the file stores a channel.
 TOL = {8: 0.5 / 255 + 1e-6, 16: 0.5 / 65535 + 1e-6, "half": 2.0**-11, "float": 1e-7}
@@ -70,21 +71,9 @@ def test_no_ppi_reads_back_none(tmp_path, ext):
     assert scan.ppi is None
 
 
-def _oiio_write(path, pixels: np.ndarray, fmt: str, **attrs) -> None:
-    """Write (H,W,C) pixels straight through OIIO, with the given spec attributes."""
-    h, w, c = pixels.shape
-    spec = oiio.ImageSpec(w, h, c, fmt)
-    for k, v in attrs.items():
-        spec.attribute(k, v)
-    out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), spec), oiio.geterror()
-    assert out.write_image(pixels)
-    out.close()
-
-
 def test_ppi_in_centimetres_is_converted(tmp_path):
     path = tmp_path / "cm.tif"
-    _oiio_write(path, np.zeros((16, 16, 3), np.uint16), "uint16", XResolution=400.0, YResolution=400.0,
+    oiio_write(path, np.zeros((16, 16, 3), np.uint16), "uint16", XResolution=400.0, YResolution=400.0,
                 ResolutionUnit="cm")
     assert io.read_scan(path).ppi == pytest.approx(1016.0)
 
@@ -100,7 +89,7 @@ def test_ppi_units_as_oiio_reports_them(tmp_path, ext, unit):
 
 def test_srgb_decode_is_the_srgb_curve(tmp_path):
     path = tmp_path / "gray128.tif"
-    _oiio_write(path, np.full((16, 16, 3), 128, np.uint8), "uint8", **{"oiio:ColorSpace": "sRGB"})
+    oiio_write(path, np.full((16, 16, 3), 128, np.uint8), "uint8", **{"oiio:ColorSpace": "sRGB"})
     scan = io.read_scan(path)
     assert scan.color_space == "srgb"
     assert scan.rgb[:, 3, 5] == pytest.approx([0.21586] * 3, abs=1e-4)
@@ -113,7 +102,7 @@ def test_srgb_decode_is_the_srgb_curve(tmp_path):
 ])
 def test_untagged_files_follow_the_bit_depth_rule(tmp_path, ext, fmt, value, expected):
     path = tmp_path / f"untagged.{ext}"
-    _oiio_write(path, np.full((16, 16, 3), value, {"uint8": np.uint8, "uint16": np.uint16}.get(fmt, np.float32)),
+    oiio_write(path, np.full((16, 16, 3), value, {"uint8": np.uint8, "uint16": np.uint16}.get(fmt, np.float32)),
                 fmt)
     assert float(io.read_scan(path).rgb.mean()) == pytest.approx(expected, abs=1e-4)
 
@@ -152,7 +141,7 @@ def test_rgba_drops_alpha(tmp_path):
     path = tmp_path / "rgba.png"
     px = np.zeros((16, 16, 4), np.uint16)
     px[..., 0], px[..., 3] = 65535, 1000
-    _oiio_write(path, px, "uint16")
+    oiio_write(path, px, "uint16")
     scan = io.read_scan(path)
     assert scan.rgb.shape == (3, 16, 16) and scan.channels == 4
     assert scan.rgb[0].min() == pytest.approx(1.0) and scan.rgb[1:].max() == 0.0

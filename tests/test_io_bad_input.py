@@ -24,6 +24,7 @@ def good_stack(h: int = 16, w: int = 16) -> MapStack:
 
 
 def oiio_write(path, pixels: np.ndarray, fmt: str, **attrs):
+    """Write (H,W,C) pixels straight through OIIO, with the given spec attributes; returns `path`."""
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, fmt)
     for k, v in attrs.items():
@@ -32,6 +33,7 @@ def oiio_write(path, pixels: np.ndarray, fmt: str, **attrs):
     assert out.open(str(path), spec), oiio.geterror()
     assert out.write_image(pixels)
     out.close()
+    return path
     return path
 
 
