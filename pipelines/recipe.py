@@ -35,7 +35,7 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
 #: they did not make the maps better (docs/learning.md), so they are off.
 ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
                                "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 5,
-                               "losses": {"render": 1.0, "render_pairs": 10},
+                               "losses": {"render": 1.0, "render_pairs": 10, "d_batch": 8},
                                "select_best": True, "select_from": 0.5, "cutmix_warmup": 100,
                                "augment_config": {"scale": (1.0, 1.0), "rot90": False, "vflip": 0.0, "hue": 0.0,
                                                   "saturation": 0.0, "value": 0.0, "noise": 0.0, "blur_prob": 0.0,

@@ -182,6 +182,30 @@ def test_cutmix_adds_its_terms_and_consistency():
     assert "cons" not in no_cons and "cutmix" in no_cons
 
 
+class Recording(PixelLinear):
+    """A PixelLinear discriminator that records the batch sizes it is shown."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, scan, maps):
+        self.seen.append(maps.shape[0])
+        return super().forward(scan, maps)
+
+
+def test_d_batch_shows_the_discriminator_only_the_first_elements():
+    disc = Recording()
+    discriminator_loss(disc, scan(b=4), maps(b=4), maps(b=4, seed=1), config=LossConfig(cutmix_prob=0, d_batch=1))
+    assert disc.seen == [2]  # one real and one fake, in one call
+    pred = maps(b=4, seed=1).requires_grad_(True)
+    only_adv = LossConfig(normals=0, roughness=0, specular=0, style=0, freq=0, d_batch=1)
+    total, _ = generator_loss(pred, maps(b=4), scan=scan(b=4), discriminator=disc, config=only_adv)
+    total.backward()
+    assert disc.seen[-1] == 1
+    assert pred.grad[0].abs().sum() > 0 and pred.grad[1:].abs().sum() == 0
+
+
 def test_consistency_is_zero_for_a_pixelwise_linear_decoder():
     _, terms = discriminator_loss(PixelLinear(), scan(), maps(), maps(seed=1), config=LossConfig(cutmix_prob=1.0),
                                   generator=torch.Generator().manual_seed(3))
@@ -241,7 +265,8 @@ def test_focal_frequency_loss_of_a_single_frequency_is_its_mse():
                                                                                   rel=1e-4)
 
 
-@pytest.mark.parametrize("bad", [dict(adv=-1.0), dict(freq=float("nan")), dict(cutmix_prob=1.5)])
+@pytest.mark.parametrize("bad", [dict(adv=-1.0), dict(freq=float("nan")), dict(cutmix_prob=1.5), dict(d_batch=-1),
+                                 dict(d_batch=2.5)])
 def test_loss_config_rejects_bad_weights(bad):
     with pytest.raises(UmatError):
         LossConfig(**bad)

@@ -40,6 +40,8 @@ class LossConfig:
     settings raise UmatError (they come from the user's command line).
     `render_pairs` > 0 evaluates L_render on that many of the light-view pairs, drawn afresh each
     step (0: all 50): the term's cost is ~1× an L1 step with all of them.
+    `d_batch` > 0 shows the discriminator only the first `d_batch` elements of a batch, in its
+    own step and in L_adv (0: all): the D's cost shrinks with it, the other terms keep the batch.
     `cutmix_prob` is the chance that a discriminator step also trains on a CutMix of real and
     fake maps (Schönfeld et al. anneal it from 0 to 0.5; a trainer may pass its own).  The
     ablation's "U-Net D. without regularisation" is cons=0, cutmix_prob=0.
@@ -50,6 +52,7 @@ class LossConfig:
     specular: float = 1.0
     render: float = 0.0
     render_pairs: int = 0
+    d_batch: int = 0
     adv: float = 0.05
     style: float = 1.0
     freq: float = 1.0
@@ -61,11 +64,13 @@ class LossConfig:
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name not in ("style_seed", "render_pairs") and not value >= 0:
+            if f.name not in ("style_seed", "render_pairs", "d_batch") and not value >= 0:
                 raise UmatError(f"LossConfig.{f.name} = {value}: weights must be >= 0")
         if not 0 <= self.render_pairs <= len(LIGHT_VIEW_PAIRS) or self.render_pairs != int(self.render_pairs):
             raise UmatError(f"LossConfig.render_pairs = {self.render_pairs}: expected a count from 0 (all) to "
                             f"{len(LIGHT_VIEW_PAIRS)}")
+        if not (self.d_batch >= 0 and self.d_batch == int(self.d_batch)):
+            raise UmatError(f"LossConfig.d_batch = {self.d_batch}: expected a count of batch elements (0: all)")
         if self.cutmix_prob > 1:
             raise UmatError(f"LossConfig.cutmix_prob = {self.cutmix_prob}: a probability, expected <= 1")
 
@@ -219,7 +224,8 @@ def generator_loss(pred: torch.Tensor, target: torch.Tensor, *, scan: torch.Tens
     if config.adv > 0:
         if discriminator is None or scan is None:
             raise ValueError("generator_loss: config.adv > 0 needs `discriminator` and `scan` (or set adv=0)")
-        raw["adv"], weights["adv"] = adversarial_loss(discriminator, scan, pred), config.adv
+        n = config.d_batch or len(pred)
+        raw["adv"], weights["adv"] = adversarial_loss(discriminator, scan[:n], pred[:n]), config.adv
     if config.style > 0:
         style = style if style is not None else _style_loss(config.style_seed, str(pred.device))
         raw["style"], weights["style"] = style(pred, target, generator=generator), config.style
@@ -243,6 +249,8 @@ def discriminator_loss(discriminator: nn.Module, scan: torch.Tensor, real: torch
     if not real.shape == fake.shape or scan.shape[0] != real.shape[0]:
         raise ValueError(f"discriminator_loss: real {tuple(real.shape)} and fake {tuple(fake.shape)} must match, "
                          f"with scan {tuple(scan.shape)} of the same batch")
+    if config.d_batch:
+        scan, real, fake = scan[:config.d_batch], real[:config.d_batch], fake[:config.d_batch]
     b, _, h, w = real.shape
     mix = None
     draw = float(torch.rand((), generator=generator, device=_rng_device(generator)))
