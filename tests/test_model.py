@@ -69,6 +69,21 @@ def test_shared_decoder_feeds_every_head_from_one_decoder():
         assert torch.equal(clone.eval()(scans()), shared(scans()))
 
 
+def test_without_attention_the_generator_is_a_plain_residual_u_net():
+    from umat_al.model.blocks import LinearAttention, MobileViTBlock
+
+    torch.manual_seed(0)
+    plain, paper = build_generator("tiny", attention=False), build_generator("tiny")
+    kinds = lambda g: {type(m) for m in g.modules()}  # noqa: E731
+    assert not kinds(plain) & {LinearAttention, MobileViTBlock} and {LinearAttention, MobileViTBlock} <= kinds(paper)
+    with torch.no_grad():
+        out = plain.eval()(scans())
+        assert out.shape == (2, 5, 70, 90) and torch.allclose(out[:, :3].norm(dim=1), torch.ones(()), atol=1e-5)
+        clone = Generator(**json.loads(json.dumps(plain.config)))
+        clone.load_state_dict(plain.state_dict())
+        assert torch.equal(clone.eval()(scans()), out)
+
+
 def test_head_ensemble_predicts_the_mean_and_samples_one_head_per_element():
     torch.manual_seed(0)
     g = build_generator("tiny", head_count=3, p_drop=0.0).eval()

@@ -39,18 +39,19 @@ class Encoder(nn.Module):
     """
 
     def __init__(self, *, in_channels: int, widths: tuple[int, ...], blocks: int, groups: int,
-                 attn_heads: int, attn_dim_head: int, attn_tokens: int, vit: dict[str, int]):
+                 attn_heads: int, attn_dim_head: int, attn_tokens: int, vit: dict[str, int], attention: bool = True):
         super().__init__()
         self.stem = nn.Conv2d(in_channels, widths[0], 3, padding=1)
         self.levels = nn.ModuleList(
             nn.Sequential(*[ResBlock(w, groups=groups) for _ in range(blocks)],
-                          LinearAttention(w, heads=attn_heads, dim_head=attn_dim_head, tokens=attn_tokens,
-                                          groups=groups))
+                          *[LinearAttention(w, heads=attn_heads, dim_head=attn_dim_head, tokens=attn_tokens,
+                                            groups=groups)] * attention)
             for w in widths[:-1]
         )
         self.downs = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(widths, widths[1:]))
         w = widths[-1]
-        self.bottleneck = nn.Sequential(ResBlock(w, groups=groups), MobileViTBlock(w, groups=groups, **vit),
+        self.bottleneck = nn.Sequential(ResBlock(w, groups=groups),
+                                        MobileViTBlock(w, groups=groups, **vit) if attention else nn.Identity(),
                                         ResBlock(w, groups=groups))
 
     def forward(self, x: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
@@ -138,7 +139,7 @@ class Generator(nn.Module):
                  groups: int = 8, attn_heads: int = 2, attn_dim_head: int = 16, attn_tokens: int = 8,
                  vit_dim: int = 64, vit_depth: int = 2, vit_heads: int = 2, vit_dim_head: int = 32,
                  vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2,
-                 head_count: int = 1, shared_decoder: bool = False):
+                 head_count: int = 1, shared_decoder: bool = False, attention: bool = True):
         super().__init__()
         widths = tuple(int(w) for w in widths)
         if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0 or head_count < 1:
@@ -148,13 +149,15 @@ class Generator(nn.Module):
             in_channels=in_channels, widths=list(widths), blocks=blocks, groups=groups, attn_heads=attn_heads,
             attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit_dim=vit_dim, vit_depth=vit_depth,
             vit_heads=vit_heads, vit_dim_head=vit_dim_head, vit_patch=vit_patch, head_hidden=head_hidden,
-            head_layers=head_layers, p_drop=p_drop, head_count=head_count, shared_decoder=shared_decoder)
+            head_layers=head_layers, p_drop=p_drop, head_count=head_count, shared_decoder=shared_decoder,
+            attention=attention)
         self.p_drop = p_drop
         self.in_channels = in_channels
         self.multiple = 2 ** (len(widths) - 1) * vit_patch
         vit = dict(inner_dim=vit_dim, depth=vit_depth, patch=vit_patch, heads=vit_heads, dim_head=vit_dim_head)
         self.encoder = Encoder(in_channels=in_channels, widths=widths, blocks=blocks, groups=groups,
-                               attn_heads=attn_heads, attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit=vit)
+                               attn_heads=attn_heads, attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit=vit,
+                               attention=attention)
         self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups)
                                       for _ in MAPS[:1 if shared_decoder else None])
         head = dict(hidden=head_hidden, layers=head_layers, p_drop=p_drop)
