@@ -144,6 +144,30 @@ def _beside_trivial(rows: list[dict], summary: dict[str, Any]) -> dict[str, Any]
     return out
 
 
+def material_rows(model, pairs, *, samples: int, tile: int, overlap: int, seed: int, pixels: int = 0,
+                  trivial: tuple[float, float] | None = None) -> tuple[list[dict[str, Any]], list[bool]]:
+    """Per material of `pairs` ((code, family, scan, maps)): the Table-2 metrics, L_BRDF, σ_BRDF
+    and the trivial predictor's metrics (None without `trivial`); and whether its maps have
+    the scanner's artifacts."""
+    import torch
+
+    from umat_al import mapio
+    from umat_al import metrics as M
+
+    rows, flags = [], []
+    for code, family, scan_path, maps_path in pairs:
+        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
+                              pixels=pixels)
+        gt = torch.from_numpy(mapio.read_maps(maps_path).to_array())
+        est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
+        t2 = M.table2(gt, est)
+        flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))
+        rows.append({"code": code, "family": family, **{TABLE2_NAMES[k]: v for k, v in t2.items()},
+                     "sigma_brdf": pred.sigma_brdf,
+                     **{f"trivial_{k}": v for k, v in _trivial_row(gt, trivial).items()}})
+    return rows, flags
+
+
 def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
                  pixels: int = 0, trivial: tuple[float, float] | None = None) -> dict[str, Any]:
     """Table-2 metrics, L_BRDF, artifact rate over the test split, and how well σ_BRDF tracks
@@ -154,22 +178,10 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
     skill_angular_deg (1 − metric/trivial); without it, those are None.  Returns {"test": the
     summary, "per_material": rows, "sparsification": the curves, "embedding": the pool's map}.
     """
-    import torch
-
-    from umat_al import mapio
     from umat_al import metrics as M
 
-    rows, flags = [], []
-    for code, family, scan_path, maps_path in test:
-        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
-                              pixels=pixels)
-        gt = torch.from_numpy(mapio.read_maps(maps_path).to_array())
-        est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
-        t2 = M.table2(gt, est)
-        flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))
-        rows.append({"code": code, "family": family, **{TABLE2_NAMES[k]: v for k, v in t2.items()},
-                     "sigma_brdf": pred.sigma_brdf,
-                     **{f"trivial_{k}": v for k, v in _trivial_row(gt, trivial).items()}})
+    rows, flags = material_rows(model, test, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
+                                trivial=trivial)
     summary: dict[str, Any] = {k: _mean([r[k] for r in rows]) for k in TABLE2_NAMES.values()}
     summary["artifact_rate"] = float(np.mean(flags)) if flags else None
     summary.update(_beside_trivial(rows, summary))
@@ -180,6 +192,35 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
                                   "trivial_l_brdf", "trivial_angular_deg")} for r in rows]
     return {"test": summary, "per_material": per, "sparsification": curves,
             "embedding": embedding(model, everyone, side=tile)}
+
+
+def calibrate(model, val, per_material: list[dict[str, Any]], *, samples: int, tile: int, overlap: int,
+              seed: int, pixels: int = 0) -> dict[str, Any]:
+    """σ_BRDF read as an expected L_BRDF (umat_al.calibration): fitted on the validation
+    carve-out `val` ((code, family, scan, maps), measured pool materials the model did not fit),
+    checked on the test split's `per_material` rows.  Returns {"fit": the Calibration as a dict
+    or None, "why_not": why there is none, "validation": [{code, sigma_brdf, l_brdf}], "test":
+    calibration.reliability on the test split (None without a fit)}."""
+    from umat_al import calibration
+
+    rows, _ = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
+    points = [{"code": r["code"], "sigma_brdf": r["sigma_brdf"], "l_brdf": r["l_brdf"]} for r in rows]
+    try:
+        cal = calibration.fit([p["sigma_brdf"] for p in points], [p["l_brdf"] for p in points])
+    except calibration.CannotCalibrate as e:
+        return {"fit": None, "why_not": str(e), "validation": points, "test": None}
+    tested = [r for r in per_material if r.get("sigma_brdf") is not None and r.get("l_brdf") is not None]
+    return {"fit": cal.as_dict(), "why_not": None, "validation": points,
+            "test": calibration.reliability(cal, [r["sigma_brdf"] for r in tested], [r["l_brdf"] for r in tested])}
+
+
+def round_calibration(metrics: dict[str, Any] | None):
+    """The umat_al.calibration.Calibration in a round's metrics (`calibrate`), or None (too few
+    validation materials, or a round evaluated before rounds calibrated)."""
+    from umat_al.calibration import Calibration
+
+    fitted = ((metrics or {}).get("calibration") or {}).get("fit")
+    return Calibration.from_dict(fitted) if fitted else None
 
 
 def behind_trivial(test: dict[str, Any]) -> dict[str, float]:

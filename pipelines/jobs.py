@@ -235,9 +235,12 @@ def retrain(step: Step, rnd: Round, error: BadCheckpoint) -> str:
 
 def evaluate(step: Step) -> str:
     """Round.metrics on the test split beside the trivial predictor's (the training set's mean
-    roughness and specular), + embedding map, training curve; state -> scoring.  The message ends
-    in a `warning:` line when there was no test material or the model does not beat the trivial predictor."""
-    from pipelines.evaluation import headline, pool_means, trivial_warning, untested_warning
+    roughness and specular), + embedding map, training curve, and the calibration of σ_BRDF on
+    the validation carve-out (also written to the model's folder for `umat-al predict`); state ->
+    scoring.  The message ends in a `warning:` line when there was no test material or the model
+    does not beat the trivial predictor."""
+    from pipelines.evaluation import calibrate, headline, pool_means, trivial_warning, untested_warning
+    from umat_al.checkpoint import CALIBRATION, write_json_atomic
 
     camp, rnd = _load(step)
     try:
@@ -256,10 +259,15 @@ def evaluate(step: Step) -> str:
                    for m, _, _, me in _rows(s, set(s.scalars(select(Material.id).where(Material.code.in_(codes)))))
                    if me is not None]
         ck = s.get(Checkpoint, rnd.checkpoint_id)
-    metrics = test_metrics(model, test, everyone, samples=step.setting(camp, "samples"),
-                           tile=step.setting(camp, "tile"), overlap=step.setting(camp, "overlap"), seed=camp.seed,
-                           pixels=step.setting(camp, "score_pixels"),  # σ_BRDF scalar for ρ(σ, L_BRDF)
-                           trivial=pool_means(trained))
+        val_ids = set(s.scalars(select(Material.id).where(Material.code.in_(ck.config.get("validation", [])))))
+        val = [(m.code, fam, link_scan(step.cat, sc, m.code, folder), link_measurement(step.cat, me, m.code, folder))
+               for m, fam, sc, me in _rows(s, val_ids) if me is not None]
+    how = dict(samples=step.setting(camp, "samples"), tile=step.setting(camp, "tile"),
+               overlap=step.setting(camp, "overlap"), seed=camp.seed,
+               pixels=step.setting(camp, "score_pixels"))  # σ_BRDF scalar for ρ(σ, L_BRDF)
+    metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
+    metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
+    write_json_atomic(Path(ck.path) / CALIBRATION, finite(metrics["calibration"]))
     metrics = finite({"n_train": len(codes), "budget": rnd.budget, **metrics,
                       "train_curve": train_curve(Path(ck.path)),
                       "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),

@@ -156,6 +156,32 @@ def _sparsification(ax, curves: Mapping, *, ause: float | None, ause_random: flo
     ax.legend(fontsize=7, frameon=False, loc="best")
 
 
+def reliability(test: Sequence[Mapping], validation: Sequence[Mapping], curve: Mapping[str, Sequence[float]],
+                bins: Sequence[Mapping], *, level: float) -> str:
+    """σ_BRDF read as an expected error: the calibration (`curve`: "sigma", "expected", "low",
+    "high") fitted on the `validation` points, the test materials against it, and the test
+    split's observed mean L_BRDF per σ-bin beside the expected one."""
+    fig = _figure(6.4, 4.2)
+    ax = fig.subplots()
+    ax.fill_between(curve["sigma"], curve["low"], curve["high"], color=_PALETTE[0], alpha=0.15, lw=0,
+                    label=f"{level:.0%} interval")
+    ax.plot(curve["sigma"], curve["expected"], color=_PALETTE[0], lw=2, label="expected L_BRDF")
+    for pts, style in ((validation, dict(marker="s", color="#333", label="validation (fitted on)")),
+                       (test, dict(marker="o", color=_PALETTE[1], label="test materials"))):
+        pts = [p for p in pts if _finite(p.get("sigma_brdf")) and _finite(p.get("l_brdf"))]
+        ax.scatter([p["sigma_brdf"] for p in pts], [p["l_brdf"] for p in pts], s=20, edgecolors="white",
+                   linewidths=0.4, **style)
+    for b in bins:
+        ax.plot([b["sigma_low"], b["sigma_high"]], [b["observed"]] * 2, color=_PALETTE[1], lw=2.5, alpha=0.8)
+    ax.set_yscale("log")
+    ax.set_title("σ_BRDF as an expected error (bars: test mean per σ-bin)", fontsize=10)
+    ax.set_xlabel("σ_BRDF (log, Eq. 2)", fontsize=9)
+    ax.set_ylabel("L_BRDF (log)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, frameon=False, loc="best")
+    return _uri(fig)
+
+
 def family_bars(rows: Sequence[Mapping]) -> str:
     """Per family (one row each): mean L_BRDF, mean angular error and mean σ_BRDF, as bars.
 

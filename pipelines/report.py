@@ -22,6 +22,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from sqlalchemy import func, select
 
@@ -30,8 +31,9 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import COLD_START, get_campaign, next_budget, pool
-from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial
+from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial, round_calibration
 from pipelines.workspace import round_dir
+from umat_al.calibration import Calibration, expected_error
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
 
@@ -154,6 +156,7 @@ def _by_family(per_material: list[dict]) -> list[dict]:
 
 
 def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
+    cal = round_calibration(rnd.metrics)
     scores: dict[int, Score] = {}
     q = (select(Score, Scan.material_id).join(Scan, Score.scan_id == Scan.id)
          .where(Score.round_id == rnd.id))
@@ -173,6 +176,8 @@ def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
                       "sigma_normals": sc.sigma_normals if sc else None,
                       "sigma_rough": sc.sigma_rough if sc else None,
                       "sigma_spec": sc.sigma_spec if sc else None,
+                      **dict(zip(("expected_l_brdf", "expected_low", "expected_high"),
+                                 expected_error(cal, sc.sigma_brdf if sc else None))),
                       "thumbnail": f"thumbs/{code}.png" if thumb.is_file() else None})
     return picks
 
@@ -280,6 +285,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             "picks": picks,
             "scores": _score_summary(s, rnd.id),
             "embedding": embedding,
+            "calibration": metrics.get("calibration"),
             "train_curve": list(metrics.get("train_curve") or []),
             "timings": timings,
             "total_s": sum(v for v in timings.values() if isinstance(v, (int, float))) if timings else None,
@@ -309,10 +315,25 @@ def _figures(d: dict) -> dict[str, str | None]:
                                                ause_random=m["test"].get("ause_random"))
         if any(p.get("sigma_brdf") is not None for p in per) else None,
         "families": plots.family_bars(d["by_family"]) if d["by_family"] else None,
+        "reliability": _reliability_figure(d["calibration"], per),
         "embedding": plots.embedding_map(d["embedding"]["points"], method=d["embedding"].get("method", "pca"))
         if d["embedding"] and d["embedding"].get("points") else None,
         "train_curve": plots.training_curve(d["train_curve"]) if d["train_curve"] else None,
     }
+
+
+def _reliability_figure(calibration: dict | None, per: list[dict]) -> str | None:
+    """The calibration panel's plot, where the round fitted one and tested it."""
+    if not calibration or not calibration.get("fit") or not (calibration.get("test") or {}).get("n"):
+        return None
+    cal = Calibration.from_dict(calibration["fit"])
+    seen = [p["sigma_brdf"] for p in per + calibration["validation"] if isinstance(p.get("sigma_brdf"), (int, float))
+            and math.isfinite(p["sigma_brdf"])]
+    pad = 0.1 * (max(seen) - min(seen)) + 1e-3
+    sigma = np.linspace(min(seen) - pad, max(seen) + pad, 60)
+    low, high = cal.interval(sigma)
+    curve = {"sigma": sigma, "expected": cal.expected(sigma), "low": low, "high": high}
+    return plots.reliability(per, calibration["validation"], curve, calibration["test"]["bins"], level=cal.level)
 
 
 def _thumbs(folder: Path, picks: list[dict]) -> dict[str, str]:

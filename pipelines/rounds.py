@@ -37,6 +37,8 @@ from pipelines import jobs, lease as leases
 from pipelines.campaigns import COLD_START, current_round, get_campaign, is_final, next_budget, pool, target_count
 from pipelines.report import write_round_report
 from pipelines.workspace import round_dir, thumb_path
+from pipelines.evaluation import round_calibration
+from umat_al.calibration import expected_error
 from umat_al.errors import UmatError
 
 #: A run takes a handful of steps per round; far more means a step that does not advance.
@@ -233,6 +235,9 @@ class WorkItem:
     reason: str
     thumbnail: str | None
     round: int
+    expected_l_brdf: float | None = None  # σ_BRDF read as an error by its round's calibration
+    expected_low: float | None = None  # the calibration's interval (its `level`, 80%)
+    expected_high: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -258,11 +263,13 @@ def worklist(cat: Catalog, campaign: str | None = None, *, k: int | None = None)
             select(Score.round_id, Material.code, Score.sigma_brdf).join(Scan, Score.scan_id == Scan.id)
             .join(Material, Scan.material_id == Material.id)
             .where(Score.round_id.in_({rid for *_, rid in rows})))}
+        calibrations = {rid: round_calibration(s.get(Round, rid).metrics) for rid in {rid for *_, rid in rows}}
         items = []
         for sel, code, fam, index, rid in rows:
             thumb = thumb_path(cat, camp.name, index, code)
-            items.append(WorkItem(code, fam, sel.rank, sigma.get((rid, code)), sel.reason,
-                                  str(thumb) if thumb.is_file() else None, index))
+            value = sigma.get((rid, code))
+            items.append(WorkItem(code, fam, sel.rank, value, sel.reason, str(thumb) if thumb.is_file() else None,
+                                  index, *expected_error(calibrations[rid], value)))
         return camp.name, items[:k] if k is not None else items
 
 

@@ -310,6 +310,56 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
     assert warned == bool(behind_trivial(test))
 
 
+def test_a_round_with_too_few_validation_materials_says_it_cannot_calibrate(round1, tmp_path, backend):
+    cat = clone(round1, tmp_path, backend)
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        cal, ck = r1.metrics["calibration"], r1.checkpoint
+    assert cal["fit"] is None and cal["test"] is None, cal
+    assert "cannot calibrate σ_BRDF: 2 validation materials" in cal["why_not"], cal
+    assert sorted(p["code"] for p in cal["validation"]) == sorted(ck.config["validation"])
+    assert json.loads((Path(ck.path) / "calibration.json").read_text())["fit"] is None
+    assert all(i["expected_l_brdf"] is None for i in json.loads(cli(cat, "next", "--format", "json").output))
+    assert "Not calibrated: cannot calibrate" in (round_folder(cat, 1) / "report.html").read_text()
+
+
+def test_a_round_calibrates_sigma_on_its_validation_materials(tmp_path, library, backend):
+    """With 4 validation materials the round fits the calibration on them (never on the test
+    split), writes it beside its model, checks it on the test split, and `next`, the picks
+    and the report read σ_BRDF through it."""
+    import numpy as np
+
+    from umat_al.calibration import Calibration
+
+    cat = make_lab(tmp_path, library, backend, settings={"val_min": 4})
+    assert cli(cat, "round", "run").exit_code == 0
+    assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
+    assert cli(cat, "round", "run").exit_code == 0
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        metrics, ck = r1.metrics, r1.checkpoint
+    cal = metrics["calibration"]
+    codes = [p["code"] for p in cal["validation"]]
+    assert sorted(codes) == sorted(ck.config["validation"]) and len(codes) == 4
+    assert not set(codes) & split_test_codes(cat)
+    assert cal["fit"] is not None and cal["fit"]["n"] == 4 and cal["fit"]["b"] >= 0
+    assert json.loads((Path(ck.path) / "calibration.json").read_text()) == cal
+    fit = Calibration.from_dict(cal["fit"])
+    per = metrics["per_material"]
+    low, high = fit.interval([p["sigma_brdf"] for p in per])
+    inside = [lo <= p["l_brdf"] <= hi for p, lo, hi in zip(per, low, high)]
+    assert cal["test"]["n"] == len(per) and cal["test"]["coverage"] == pytest.approx(np.mean(inside))
+    items = json.loads(cli(cat, "next", "--format", "json").output)
+    for i in items:
+        assert i["expected_l_brdf"] == pytest.approx(float(fit.expected(i["sigma_brdf"])))
+        assert i["expected_low"] < i["expected_l_brdf"] < i["expected_high"]
+    table = cli(cat, "next")
+    assert "expected L_BRDF" in table.output and "80% interval" in table.output
+    html = (round_folder(cat, 1) / "report.html").read_text()
+    assert 'id="calibration-table"' in html and 'id="reliability-bins"' in html
+    assert f'{items[0]["expected_l_brdf"]:.3g}' in html
+
+
 @pytest.mark.parametrize("skills, named", [({"skill_l_brdf": 0.1, "skill_angular_deg": 0.2}, []),
                                            ({"skill_l_brdf": -0.1, "skill_angular_deg": 0.2}, ["L_BRDF"]),
                                            ({"skill_l_brdf": 0.1, "skill_angular_deg": 0.0}, ["angular error"]),

@@ -36,8 +36,10 @@ def test_next_lists_the_requests_with_reasons_and_thumbnails(lab):
     assert [i["rank"] for i in items] == [1, 2, 3, 4, 5, 6]
     assert [i["code"] for i in items] == [code for _, code, _, _ in selections(lab, 0)]
     for i in items:
-        assert set(i) == {"code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round"}
+        assert set(i) == {"code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round", "expected_l_brdf",
+                          "expected_low", "expected_high"}
         assert i["sigma_brdf"] is None and i["reason"].startswith("cold start: seeded random pick")
+        assert i["expected_l_brdf"] is None  # no model yet: nothing to read σ_BRDF with
         assert Path(i["thumbnail"]).is_file() and i["thumbnail"].endswith(f"round-0/thumbs/{i['code']}.png")
 
 
@@ -46,7 +48,8 @@ def test_next_as_csv_and_table(lab):
     assert r.exit_code == 0
     rows = list(csv.DictReader(io.StringIO(r.output)))
     assert [row["rank"] for row in rows] == ["1", "2", "3"]
-    assert set(rows[0]) == {"code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round"}
+    assert set(rows[0]) == {"code", "family", "rank", "sigma_brdf", "expected_l_brdf", "expected_low", "expected_high",
+                            "reason", "thumbnail", "round"}
     table = cli(lab, "next")
     assert table.exit_code == 0 and rows[0]["code"] in table.output and "measure next" in table.output
     folder = str(Path(rows[0]["thumbnail"]).parent)

@@ -41,6 +41,8 @@ STATE_FILE = "state.pt"
 META_FILE = "meta.json"
 #: A run directory's record of the codes it trained on and held out (written by umat_al.train).
 HELDOUT = "heldout.json"
+#: σ_BRDF's calibration on the run's validation materials (umat_al.calibration), when a round wrote it.
+CALIBRATION = "calibration.json"
 
 
 @dataclass(frozen=True)

@@ -70,12 +70,14 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
             tile: Annotated[int, typer.Option(min=16, help="Tile side, px (memory grows with it).")] = 512,
             overlap: Annotated[int, typer.Option(min=0, help="Tile overlap, px.")] = 64,
             json_out: JsonOption = False) -> None:
-    """Predict maps, σ maps, σ_BRDF and three re-renders for each scan.
+    """Predict maps, σ maps, σ_BRDF and three re-renders for each scan; with a round's model (its
+    run folder holds the calibration of σ_BRDF), the expected L_BRDF and its 80% interval too.
 
     Example: umat-al predict scans/*.tif --model runs/small --out predictions --samples 20
     """
     from catalog.names import safe_child
-    from umat_al.checkpoint import load_generator
+    from umat_al import calibration
+    from umat_al.checkpoint import CALIBRATION, load_generator
     from umat_al.errors import UmatError
     from umat_al.infer import save_prediction
 
@@ -88,12 +90,19 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
         raise UmatError(f"no such scan file: {', '.join(missing)}")
     folders = {path: safe_child(out, path.stem) for path in scans}  # "...png" would write into out/..
     generator = load_generator(model)
+    cal = calibration.read(model / CALIBRATION)
     results = []
     for path in scans:
         result = save_prediction(generator, path, folders[path], samples=samples, tile=tile, overlap=overlap)
+        if cal is not None and result.get("sigma_brdf") is not None:
+            low, high = cal.interval(result["sigma_brdf"])
+            result.update(expected_l_brdf=float(cal.expected(result["sigma_brdf"])), expected_low=float(low),
+                          expected_high=float(high), expected_level=cal.level)
         results.append(result)
         if not json_out:
             sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""
+            if "expected_l_brdf" in result:
+                sigma += ", " + calibration.describe(cal, result["sigma_brdf"])
             err_console.print(f"{path.name}: {folders[path]}{sigma} ({result['timings']['total_s']:.1f} s)")
     if json_out:
         console.print_json(json.dumps(results))

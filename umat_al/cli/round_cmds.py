@@ -213,9 +213,12 @@ def next_(campaign: CampaignOption = None,
         return
     if fmt == "csv":
         writer = csv.writer(sys.stdout)
-        writer.writerow(["code", "family", "rank", "sigma_brdf", "reason", "thumbnail", "round"])
+        writer.writerow(["code", "family", "rank", "sigma_brdf", "expected_l_brdf", "expected_low", "expected_high",
+                         "reason", "thumbnail", "round"])
         for i in items:
-            writer.writerow([i.code, i.family, i.rank, "" if i.sigma_brdf is None else f"{i.sigma_brdf:.6g}",
+            writer.writerow([i.code, i.family, i.rank,
+                             *("" if v is None else f"{v:.6g}"
+                               for v in (i.sigma_brdf, i.expected_l_brdf, i.expected_low, i.expected_high)),
                              i.reason, i.thumbnail or "", i.round])
         return
     if not items:
@@ -224,12 +227,17 @@ def next_(campaign: CampaignOption = None,
     # Thumbnails are THUMBS/CODE.png: one folder, named under the table, leaves the reasons room.
     folders = {str(Path(i.thumbnail).parent) for i in items if i.thumbnail}
     shared = folders.pop() if len(folders) == 1 and all(i.thumbnail for i in items) else None
-    table = Table("rank", _name("code", [i.code for i in items]), "family", "σ_BRDF", "why",
-                  *([] if shared else ["thumbnail"]),
-                  title=f"campaign {name}: measure next",
-                  caption=f"thumbnails (scan | σ_BRDF map): {Path(shared) / 'CODE.png'}" if shared else None)
+    calibrated = any(i.expected_l_brdf is not None for i in items)
+    notes = [f"thumbnails (scan | σ_BRDF map): {Path(shared) / 'CODE.png'}" if shared else "",
+             "expected L_BRDF: σ_BRDF read by its round's calibration (80% interval)" if calibrated else
+             "no expected L_BRDF: the round had too few validation materials to calibrate σ_BRDF"]
+    table = Table("rank", _name("code", [i.code for i in items]), "family", "σ_BRDF",
+                  *(["expected L_BRDF"] if calibrated else []), "why", *([] if shared else ["thumbnail"]),
+                  title=f"campaign {name}: measure next", caption="\n".join(n for n in notes if n))
     for i in items:
-        table.add_row(str(i.rank), i.code, i.family, _num(i.sigma_brdf), i.reason,
+        expected = ([] if not calibrated else ["—" if i.expected_l_brdf is None else
+                    f"{i.expected_l_brdf:.3g} ({i.expected_low:.3g}–{i.expected_high:.3g})"])
+        table.add_row(str(i.rank), i.code, i.family, _num(i.sigma_brdf), *expected, i.reason,
                       *([] if shared else [i.thumbnail or "—"]))
     console.print(table)
 

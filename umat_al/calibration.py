@@ -1,0 +1,149 @@
+"""σ_BRDF read as an expected error: a monotone map from σ_BRDF to L_BRDF, with an interval.
+
+A round fits it on its validation carve-out (measured pool materials the model did not fit on,
+never the test split) and applies it to every scan it scores:
+
+    log L_BRDF = a + b · σ_BRDF + ε,   b ≥ 0,   ε ~ s · t(n − 2)
+
+σ_BRDF is already a logarithm (Eq. 2: the mean over pixels of the log of the rendered spread),
+so this is a power law between the spread and the error.
+- Why a fitted line and not isotonic regression: a round has 2–25 validation materials (10% of
+  what it measured), too few for a step function to say anything between its points; L_BRDF is
+  positive and spreads over a factor of several, which its log makes additive.
+- Monotone by construction: where least squares finds b < 0 (σ_BRDF ranks the validation errors
+  the wrong way round), b is set to 0 and the fit is the mean log error: every scan gets the same
+  expected error, and the order of σ_BRDF — the worklist's — is never reversed.
+- The expected L_BRDF is the fit's median, exp(a + b·σ_BRDF); the `level` interval is the
+  regression's prediction interval for a new material (Student t, the leverage of its σ
+  included), mapped back through exp.
+- Fewer than `MIN_MATERIALS` validation materials: `fit` raises CannotCalibrate and says so;
+  no interval is invented.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from umat_al.errors import UmatError
+
+#: The fewest validation materials a calibration is fitted on (3 leave one degree of freedom).
+MIN_MATERIALS = 4
+#: The interval's nominal coverage.
+LEVEL = 0.8
+
+
+class CannotCalibrate(UmatError):
+    """Too few (or unusable) validation materials to read σ_BRDF as an expected error."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The fitted map: log L = a + b·σ_BRDF, residual scale `s` on `dof` degrees of freedom,
+    `mean_x` and `sxx` (the validation σ_BRDF's mean and sum of squared deviations) for leverage."""
+
+    a: float
+    b: float
+    s: float
+    dof: int
+    n: int
+    mean_x: float
+    sxx: float
+    level: float = LEVEL
+
+    def expected(self, sigma: Any) -> np.ndarray:
+        """The expected (median) L_BRDF of scans with σ_BRDF `sigma`."""
+        return np.exp(self.a + self.b * np.asarray(sigma, dtype=np.float64))
+
+    def interval(self, sigma: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of the `level` prediction interval of L_BRDF at σ_BRDF `sigma`."""
+        x = np.asarray(sigma, dtype=np.float64)
+        leverage = 1.0 / self.n + ((x - self.mean_x) ** 2 / self.sxx if self.b > 0 and self.sxx > 0 else 0.0)
+        half = stats.t.ppf(0.5 + self.level / 2, self.dof) * self.s * np.sqrt(1.0 + leverage)
+        centre = self.a + self.b * x
+        return np.exp(centre - half), np.exp(centre + half)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Calibration:
+        return cls(**{k: data[k] for k in ("a", "b", "s", "dof", "n", "mean_x", "sxx", "level")})
+
+
+def fit(sigma: Any, l_brdf: Any, *, level: float = LEVEL, min_materials: int = MIN_MATERIALS) -> Calibration:
+    """The calibration of σ_BRDF against the L_BRDF of the same materials (validation carve-out)."""
+    sigma, l_brdf = np.asarray(sigma, dtype=np.float64), np.asarray(l_brdf, dtype=np.float64)
+    keep = np.isfinite(sigma) & np.isfinite(l_brdf) & (l_brdf > 0)
+    n = int(keep.sum())
+    if n < min_materials:
+        raise CannotCalibrate(f"cannot calibrate σ_BRDF: {n} validation material{'s' * (n != 1)} with a σ_BRDF "
+                              f"and an L_BRDF, at least {min_materials} needed (raise the campaign's val_min "
+                              f"or val_fraction)")
+    x, y = sigma[keep], np.log(l_brdf[keep])
+    mean_x, sxx = float(x.mean()), float(((x - x.mean()) ** 2).sum())
+    b = float(((x - mean_x) * (y - y.mean())).sum() / sxx) if sxx > 0 else 0.0
+    if b <= 0:  # no (or reversed) relation: a constant, which keeps the worklist's order
+        b, a, dof = 0.0, float(y.mean()), n - 1
+    else:
+        a, dof = float(y.mean() - b * mean_x), n - 2
+    residual = y - (a + b * x)
+    s = math.sqrt(float((residual ** 2).sum()) / dof)
+    return Calibration(a=a, b=b, s=s, dof=dof, n=n, mean_x=mean_x, sxx=sxx, level=level)
+
+
+def reliability(cal: Calibration, sigma: Any, l_brdf: Any, *, bins: int = 4) -> dict[str, Any]:
+    """How the calibration holds on other materials (the test split): the share of them inside
+    their interval (`coverage`, against the nominal `level`), the calibration error (the mean,
+    over σ-bins of about equal counts, of |mean expected − mean observed| weighted by the bin's
+    share), and the bins themselves (σ range, count, mean expected, mean observed)."""
+    sigma, l_brdf = np.asarray(sigma, dtype=np.float64), np.asarray(l_brdf, dtype=np.float64)
+    keep = np.isfinite(sigma) & np.isfinite(l_brdf)
+    sigma, l_brdf = sigma[keep], l_brdf[keep]
+    if not len(sigma):
+        return {"n": 0, "level": cal.level, "coverage": None, "calibration_error": None, "bins": []}
+    expected = cal.expected(sigma)
+    low, high = cal.interval(sigma)
+    order = np.argsort(sigma, kind="stable")
+    rows = []
+    for part in np.array_split(order, min(bins, len(order))):
+        rows.append({"sigma_low": float(sigma[part].min()), "sigma_high": float(sigma[part].max()), "n": len(part),
+                     "expected": float(expected[part].mean()), "observed": float(l_brdf[part].mean())})
+    error = sum(r["n"] * abs(r["expected"] - r["observed"]) for r in rows) / len(sigma)
+    return {"n": int(len(sigma)), "level": cal.level,
+            "coverage": float(np.mean((l_brdf >= low) & (l_brdf <= high))), "calibration_error": float(error),
+            "bins": rows}
+
+
+def expected_error(cal: Calibration | None, sigma: float | None) -> tuple[float | None, float | None, float | None]:
+    """(expected L_BRDF, interval low, interval high) of a scan with σ_BRDF `sigma`; Nones where
+    there is no calibration or no finite σ."""
+    if cal is None or sigma is None or not math.isfinite(sigma):
+        return None, None, None
+    low, high = cal.interval(sigma)
+    return float(cal.expected(sigma)), float(low), float(high)
+
+
+def describe(cal: Calibration, sigma: float) -> str:
+    """"expected L_BRDF 0.21 (80% interval 0.17–0.26)" for one scan."""
+    low, high = cal.interval(sigma)
+    return (f"expected L_BRDF {float(cal.expected(sigma)):.3g} ({cal.level:.0%} interval "
+            f"{float(low):.3g}–{float(high):.3g})")
+
+
+def read(path: Path) -> Calibration | None:
+    """The calibration a round wrote beside its model (umat_al.checkpoint.CALIBRATION; what
+    `pipelines.evaluation.calibrate` returns), or None where there is none or it had no fit."""
+    try:
+        fitted = json.loads(Path(path).read_text()).get("fit")
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, AttributeError) as e:
+        raise UmatError(f"{path}: not a calibration file ({e})") from None
+    return Calibration.from_dict(fitted) if fitted else None
