@@ -1,0 +1,276 @@
+"""`umat-al export`: digitised swatches as files a render engine reads, with Mitsuba previews.
+
+Which maps a material exports: its measurement where it has one (the first, the one rounds train
+on), else the maps a model predicts from its scan: `--model RUN`, else the latest trained round of
+`--campaign`.  Which materials: the codes named; without codes, `--campaign C` exports what that
+campaign picked (every round's selections, requested or measured, not the skipped ones: the
+swatches the lab is working through), and `--all` every material with a scan.
+
+Everything is checked before anything is written (formats, the output folder, every code, a model
+for every unmeasured material, Mitsuba for --preview), and the folder is filled under a temp
+name beside --out and renamed into place at the end (`umat_al.io.atomic_dir`): an error at any
+point leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from umat_al.cli import app
+from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+from umat_al.preview import SIZE
+
+#: Tiling of a prediction made with --model (a campaign's own settings say it for its model).
+TILE, OVERLAP = 512, 64
+SUMMARY = "export.json"
+
+
+@dataclass
+class Item:
+    """One material to export: its scan and (maybe) measurement, linked where the readers find them."""
+
+    code: str
+    family: str
+    scan: Path
+    maps: Path | None
+    measured: dict[str, Any] | None
+
+
+@dataclass
+class Model:
+    """The generator that predicts unmeasured maps, how to tile its input, and what it is."""
+
+    generator: Any
+    tile: int
+    overlap: int
+    source: dict[str, Any]
+
+
+def _check_out(out: Path) -> None:
+    from umat_al.errors import OutputNotEmpty, UmatError
+
+    if out.exists() and not out.is_dir():
+        raise UmatError(f"--out {out}: is a file; export writes a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise OutputNotEmpty(f"--out {out}: the folder is not empty ({sum(1 for _ in out.iterdir())} entries); "
+                             f"export writes into a new or empty folder only: pick another --out")
+
+
+def _materials(s, codes: list[str], campaign, every: bool) -> list:
+    """The Material rows to export, in code order; unknown codes are one error naming them all."""
+    from sqlalchemy import select
+
+    from catalog.models import Material, Round, Scan, Selection
+    from umat_al.errors import UmatError
+
+    if codes:
+        found = {m.code: m for m in s.scalars(select(Material).where(Material.code.in_(codes)))}
+        unknown = [c for c in codes if c not in found]
+        if unknown:
+            raise UmatError(f"no material with code {', '.join(map(repr, unknown))} in the catalog "
+                            f"(`umat-al materials` lists them)")
+        return [found[c] for c in sorted(set(codes))]
+    if every:
+        return list(s.scalars(select(Material).where(Material.id.in_(select(Scan.material_id)))
+                              .order_by(Material.code)))
+    picked = (select(Selection.material_id).join(Round, Selection.round_id == Round.id)
+              .where(Round.campaign_id == campaign.id, Selection.status != "skipped"))
+    rows = list(s.scalars(select(Material).where(Material.id.in_(picked)).order_by(Material.code)))
+    if not rows:
+        raise UmatError(f"campaign {campaign.name} has picked nothing yet; name the codes to export, or --all")
+    return rows
+
+
+def _items(cat, s, materials: list, links: Path) -> list[Item]:
+    """Each material's first scan and first measurement, linked under `links` (the store has no suffixes)."""
+    from pipelines.workspace import link_measurement, link_scan
+    from umat_al.errors import UmatError
+
+    bare = [m.code for m in materials if not m.scans]
+    if bare:
+        raise UmatError(f"{', '.join(bare)}: no scan in the catalog, so nothing to export "
+                        f"(`umat-al import scans` first)")
+    items = []
+    for m in materials:
+        me = m.measurements[0] if m.measurements else None
+        measured = None if me is None else {
+            "kind": "measured", "instrument": me.instrument, "file": me.filename, "measurement_id": me.id,
+            "measured_at": me.measured_at.isoformat() if me.measured_at else None}
+        items.append(Item(m.code, m.family.name, link_scan(cat, m.scans[0], m.code, links),
+                          None if me is None else link_measurement(cat, me, m.code, links), measured))
+    return items
+
+
+def _campaign_model(cat, s, campaign) -> Model | None:
+    """The campaign's latest trained round's generator, checked against its Checkpoint row; None if none."""
+    from sqlalchemy import select
+
+    from catalog.models import Checkpoint, Round
+    from pipelines.recipe import setting
+    from umat_al.checkpoint import load_generator
+    from umat_al.errors import BadCheckpoint
+
+    rnd = s.scalar(select(Round).where(Round.campaign_id == campaign.id, Round.checkpoint_id.is_not(None))
+                   .order_by(Round.index.desc()).limit(1))
+    if rnd is None:
+        return None
+    ck = s.get(Checkpoint, rnd.checkpoint_id)
+    generator = load_generator(ck.path)
+    if ck.sha256 and generator.checkpoint["generator_sha256"] != ck.sha256:
+        raise BadCheckpoint(f"{ck.path}: generator weights differ from the ones round {rnd.index} of campaign "
+                            f"{campaign.name} was trained to (sha256 {ck.sha256[:12]}…); `umat-al fsck` checks them")
+    return Model(generator, setting(campaign, "tile"), setting(campaign, "overlap"),
+                 {"kind": "predicted", "campaign": campaign.name, "round": rnd.index, **generator.checkpoint})
+
+
+def _run_model(run: Path) -> Model:
+    from umat_al.checkpoint import load_generator
+
+    generator = load_generator(run)
+    return Model(generator, TILE, OVERLAP, {"kind": "predicted", **generator.checkpoint})
+
+
+def _plan(db, store, codes, campaign_name, model_run, every, want_model: bool, links: Path):
+    """(items, model or None), or the error that stops the export before it writes anything."""
+    from catalog.db import open_catalog
+    from pipelines.campaigns import get_campaign
+    from umat_al.errors import UmatError
+
+    with open_catalog(db, store) as cat, cat.session() as s:
+        campaign = get_campaign(s, campaign_name) if campaign_name is not None else None
+        items = _items(cat, s, _materials(s, codes, campaign, every), links)
+        unmeasured = [i.code for i in items if i.maps is None]
+        model = None
+        if unmeasured or want_model:
+            model = _run_model(model_run) if model_run is not None else (
+                _campaign_model(cat, s, campaign) if campaign is not None else None)
+    if unmeasured and model is None:
+        why = (f"campaign {campaign.name} has no trained model yet (`umat-al round run` trains one)"
+               if campaign is not None else "no model was named to predict them")
+        raise UmatError(f"{', '.join(unmeasured)}: no measurement and no prediction: {why}; pass --campaign C "
+                        f"(its latest round's model) or --model RUN (a `umat-al train` run)")
+    return items, model
+
+
+def _predict(model: Model, rgb):
+    from umat_al.infer import predict_tiled
+    from umat_al.maps import MapStack
+
+    maps = predict_tiled(model.generator, rgb, tile=model.tile, overlap=model.overlap, samples=0).maps
+    return MapStack.from_array(maps).normalised()
+
+
+def _export_one(item: Item, folder: Path, model: Model | None, formats, preview: int | None) -> dict:
+    """The files of one material in `folder` (and its preview, `preview` px a side): its material.json record."""
+    from umat_al import export, io, mapio
+
+    scan = io.read_scan(item.scan)
+    measured = mapio.read_maps(item.maps) if item.maps is not None else None
+    wanted = measured is None or preview is not None
+    predicted = _predict(model, scan.rgb) if model is not None and wanted else None
+    chosen, source = (measured, item.measured) if measured is not None else (predicted, model.source)
+    swatch = export.Swatch(item.code, scan.rgb, chosen, scan.ppi, {"family": item.family, **source})
+    record = export.write_swatch(folder, swatch, formats)
+    if preview is not None:
+        record["preview"] = _preview(folder, swatch, predicted if measured is not None else None, model, preview)
+        export.write_record(folder, record)
+    return record
+
+
+def _preview(folder: Path, swatch, predicted, model: Model | None, size: int) -> dict:
+    """preview.png: the exported maps rendered by Mitsuba, beside the prediction's where the
+    exported maps are measured and a model predicted them too (its textures in predicted/)."""
+    from umat_al import export, preview
+
+    panels, labels = [], []
+    if predicted is not None:
+        other = export.Swatch(swatch.code, swatch.base_color, predicted, swatch.ppi, model.source)
+        export.write_textures(folder / "predicted", other)
+        panels.append(preview.render(folder / "predicted", swatch.code, size=size))
+        labels.append("predicted")
+    panels.append(preview.render(folder, swatch.code, size=size))
+    labels.append(swatch.source["kind"])
+    preview.write_preview(folder / "preview.png", panels, labels)
+    return {"file": "preview.png", "panels": labels, "renderer": f"Mitsuba {preview.version()} {preview.VARIANT}"}
+
+
+@app.command("export")
+@user_errors
+def export_(out: Annotated[Path, typer.Option("--out", help="Folder to create (or an empty one): one sub-folder "
+                                              "per material.", show_default=False)],
+            codes: Annotated[Optional[list[str]], typer.Argument(help="Material codes.", show_default=False)] = None,
+            fmt: Annotated[str, typer.Option("--format", help="materialx, gltf and/or maps, comma-separated "
+                                             "(16-bit PNG textures are always written).")] = "materialx,gltf",
+            campaign: Annotated[Optional[str], typer.Option(
+                "--campaign", "-c", help="Predict unmeasured maps with this campaign's latest round model; "
+                                         "without codes, export the campaign's picks.")] = None,
+            model: Annotated[Optional[Path], typer.Option(
+                "--model", help="Predict with this training run (umat-al train --out) instead.")] = None,
+            every: Annotated[bool, typer.Option("--all", help="Every material with a scan.")] = False,
+            preview: Annotated[bool, typer.Option(
+                "--preview", help="Render preview.png with Mitsuba 3 (the 'render' extra): predicted | measured "
+                                  "where both exist.")] = False,
+            preview_size: Annotated[int, typer.Option("--preview-size", min=16, max=2048,
+                                                      help="Side of each preview panel, px.")] = SIZE,
+            db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
+    """Write swatches for render engines: measured maps, else predicted ones, as textures, MaterialX, glTF.
+
+    Example: umat-al export --campaign lab --out exports/lab --format materialx,gltf --preview
+    """
+    from catalog.names import safe_child
+    from umat_al import export, io
+    from umat_al.errors import UmatError
+
+    formats = export.parse_formats(fmt)
+    if codes and every:
+        raise UmatError("name material codes or pass --all, not both")
+    if not codes and not every and campaign is None:
+        raise UmatError("say what to export: material codes, --campaign C (its picks) or --all")
+    _check_out(out)
+    if preview:
+        from umat_al.preview import mitsuba
+
+        mitsuba()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="umat-al-export-") as links:
+        items, predictor = _plan(db, store, codes or [], campaign, model, every, preview or model is not None,
+                                 Path(links))
+        if not items:
+            raise UmatError("the catalog has no material with a scan to export")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        records = []
+        with io.atomic_dir(out) as tmp:
+            for item in items:
+                t1 = time.perf_counter()
+                records.append(_export_one(item, safe_child(tmp, item.code), predictor, formats,
+                                           preview_size if preview else None))
+                if not as_json:
+                    _say_one(records[-1], out, time.perf_counter() - t1)
+            summary = {"out": str(out.resolve()), "formats": list(formats), "materials": records,
+                       "seconds": round(time.perf_counter() - t0, 2)}
+            io.atomic_bytes(tmp / SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
+    if as_json:
+        console.print_json(json.dumps(summary))
+        return
+    checked = sorted({v for r in records for v in r["validated"].values()})
+    console.print(f"exported {len(records)} material(s) to {out} ({', '.join(formats)})"
+                  + (f"; {'; '.join(checked)}" if checked else ""), highlight=False, soft_wrap=True)
+
+
+def _say_one(record: dict, out: Path, seconds: float) -> None:
+    source = record["source"]
+    if source["kind"] == "measured":
+        by = source.get("instrument") or ""
+    else:
+        by = f"round {source['round']} of campaign {source['campaign']}" if "campaign" in source else source["run"]
+    shown = " | ".join(record["preview"]["panels"]) if "preview" in record else ""
+    err_console.print(f"{record['code']}: {source['kind']} maps{f' ({by})' if by else ''} -> "
+                      f"{out / record['code']}{f', preview {shown}' if shown else ''} ({seconds:.1f} s)",
+                      highlight=False, markup=False, soft_wrap=True)
