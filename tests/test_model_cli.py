@@ -83,6 +83,29 @@ def test_predict_writes_maps_sigma_renders_and_result(run, library, tmp_path):
     assert maps.size == (64, 64)
 
 
+def test_predict_reads_sigma_through_the_calibration_beside_the_model(run, library, tmp_path):
+    """A round's model folder holds calibration.json (pipelines.evaluation.calibrate): predict
+    gives the expected L_BRDF and its interval with it, and nothing without it."""
+    import shutil
+
+    from umat_al.calibration import Calibration, fit
+
+    scan = sorted((library / "scans").glob("*.tif"))[0]
+    bare = cli("predict", scan, "--model", run, "--out", tmp_path / "bare", "--samples", "3", "--tile", "48", "--json")
+    assert bare.exit_code == 0 and "expected_l_brdf" not in json.loads(bare.output)[0]
+    model = tmp_path / "model"
+    shutil.copytree(run, model)
+    cal = fit([-4.0, -3.5, -3.0, -2.5, -2.0], [0.20, 0.22, 0.26, 0.27, 0.33])
+    (model / "calibration.json").write_text(json.dumps({"fit": cal.as_dict(), "why_not": None}))
+    r = cli("predict", scan, "--model", model, "--out", tmp_path / "pred", "--samples", "3", "--tile", "48")
+    assert r.exit_code == 0, r.output
+    result = json.loads((tmp_path / "pred" / scan.stem / "result.json").read_text())
+    assert result["expected_l_brdf"] == pytest.approx(float(Calibration.from_dict(cal.as_dict())
+                                                            .expected(result["sigma_brdf"])))
+    assert result["expected_low"] < result["expected_l_brdf"] < result["expected_high"]
+    assert "expected L_BRDF" in r.output and "80% interval" in r.output
+
+
 def test_predict_a_bad_scan_names_it(run, tmp_path):
     bad = tmp_path / "broken.tif"
     bad.write_bytes(b"not a tiff at all")

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from umat_al.calibration import expected_error
 from umat_al.checkpoint import HELDOUT
 from umat_al.errors import UmatError
 from umat_al.io import atomic
@@ -234,8 +235,10 @@ def _write_exr(path, channels: dict[str, np.ndarray]) -> None:
 
 
 def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int = 20, tile: int = 512,
-                    overlap: int = 64, seed: int = 0) -> dict:
-    """Predict one scan file and write out_dir/{maps.exr, *.png, sigma.exr, render_*.png, result.json}."""
+                    overlap: int = 64, seed: int = 0, calibration=None) -> dict:
+    """Predict one scan file and write out_dir/{maps.exr, *.png, sigma.exr, render_*.png, result.json};
+    with a `calibration` (umat_al.calibration.Calibration) and σ, the result holds the expected
+    L_BRDF and its interval too."""
     from pathlib import Path
 
     from umat_al import io
@@ -269,6 +272,9 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
               "sigma_brdf": pred.sigma_brdf, "sigma": pred.sigma_means,
               "sigma_preview_scale": scales or None, "lights": RELIGHTS,
               "timings": {**pred.timings, "render_s": time.perf_counter() - t}, "files": files}
+    if calibration is not None and pred.sigma_brdf is not None:
+        expected, low, high = expected_error(calibration, pred.sigma_brdf)
+        result.update(expected_l_brdf=expected, expected_low=low, expected_high=high, expected_level=calibration.level)
     write_json_atomic(out / "result.json", result)
     return result
 

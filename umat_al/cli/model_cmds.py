@@ -93,11 +93,8 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
     cal = calibration.read(model / CALIBRATION)
     results = []
     for path in scans:
-        result = save_prediction(generator, path, folders[path], samples=samples, tile=tile, overlap=overlap)
-        if cal is not None and result.get("sigma_brdf") is not None:
-            low, high = cal.interval(result["sigma_brdf"])
-            result.update(expected_l_brdf=float(cal.expected(result["sigma_brdf"])), expected_low=float(low),
-                          expected_high=float(high), expected_level=cal.level)
+        result = save_prediction(generator, path, folders[path], samples=samples, tile=tile, overlap=overlap,
+                                 calibration=cal)
         results.append(result)
         if not json_out:
             sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""
