@@ -27,7 +27,7 @@ import torch
 
 from umat_al.checkpoint import find, load_generator, write_json_atomic
 from umat_al.data import holdout_split, read_library
-from umat_al.infer import evaluate_pairs
+from umat_al.evaluation import evaluate_pairs
 from umat_al.train import TrainConfig, train
 
 

@@ -24,7 +24,7 @@ from umat_al.infer import predict_tiled
 from umat_al.io import read_scan
 from umat_al.metrics import table2
 
-KEYS = ("l_brdf", "angular_deg", "l1_roughness", "l1_specular")
+KEYS = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
 
 
 def main() -> None:

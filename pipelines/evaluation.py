@@ -102,9 +102,6 @@ def embedding(model, everyone, *, side: int) -> dict[str, Any]:
                                          "split": split} for (c, f, split, _), (x, y) in zip(everyone, xy)]}
 
 
-#: Round.metrics names (contract) of metrics.table2's keys.
-TABLE2_NAMES = {"l_brdf": "l_brdf", "angular_deg": "angular_deg", "l1_roughness": "rough_l1",
-                "rho_roughness": "rough_rho", "l1_specular": "spec_l1", "rho_specular": "spec_rho"}
 #: The metrics the trivial predictor is scored on (Round.metrics["test"]["trivial_" + name]).
 TRIVIAL_NAMES = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
 #: The skills (Round.metrics["test"]["skill_" + name]) that must be positive, and how people call them.
@@ -124,16 +121,6 @@ def _mean(values) -> float | None:
     return float(np.nanmean(values)) if len(values) else None
 
 
-def _trivial_row(gt, trivial: tuple[float, float] | None) -> dict[str, float | None]:
-    """The trivial predictor's table-2 metrics (Round.metrics names) against one ground truth."""
-    from umat_al import metrics as M
-
-    if trivial is None:
-        return dict.fromkeys(TRIVIAL_NAMES)
-    t2 = M.table2(gt, M.trivial_maps(gt, *trivial))
-    return {TABLE2_NAMES[k]: v for k, v in t2.items() if TABLE2_NAMES[k] in TRIVIAL_NAMES}
-
-
 def _beside_trivial(rows: list[dict], summary: dict[str, Any]) -> dict[str, Any]:
     """trivial_* (means over the test materials) and skill_* of the model's means."""
     from umat_al.metrics import skill
@@ -145,27 +132,13 @@ def _beside_trivial(rows: list[dict], summary: dict[str, Any]) -> dict[str, Any]
 
 
 def material_rows(model, pairs, *, samples: int, tile: int, overlap: int, seed: int, pixels: int = 0,
-                  trivial: tuple[float, float] | None = None) -> tuple[list[dict[str, Any]], list[bool]]:
-    """Per material of `pairs` ((code, family, scan, maps)): the Table-2 metrics, L_BRDF, σ_BRDF
-    and the trivial predictor's metrics (None without `trivial`); and whether its maps have
-    the scanner's artifacts."""
-    import torch
+                  trivial: tuple[float, float] | None = None) -> list[dict[str, Any]]:
+    """umat_al.evaluation.material_row of each of `pairs` ((code, family, scan, maps)), σ on the
+    campaign's pixel grid (`pixels`), the overlap capped at a quarter of the tile."""
+    from umat_al.evaluation import material_row
 
-    from umat_al import mapio
-    from umat_al import metrics as M
-
-    rows, flags = [], []
-    for code, family, scan_path, maps_path in pairs:
-        scan, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed,
-                              pixels=pixels)
-        gt = torch.from_numpy(mapio.read_maps(maps_path).to_array())
-        est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))
-        t2 = M.table2(gt, est)
-        flags.append(bool(M.artifacts(torch.from_numpy(scan.rgb), est, ppi=scan.ppi)["artifact"]))
-        rows.append({"code": code, "family": family, **{TABLE2_NAMES[k]: v for k, v in t2.items()},
-                     "sigma_brdf": pred.sigma_brdf,
-                     **{f"trivial_{k}": v for k, v in _trivial_row(gt, trivial).items()}})
-    return rows, flags
+    return [material_row(model, code, family, scan, maps, samples=samples, tile=tile, overlap=min(overlap, tile // 4),
+                         seed=seed, pixels=pixels, trivial=trivial) for code, family, scan, maps in pairs]
 
 
 def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
@@ -180,10 +153,10 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
     """
     from umat_al import metrics as M
 
-    rows, flags = material_rows(model, test, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
-                                trivial=trivial)
-    summary: dict[str, Any] = {k: _mean([r[k] for r in rows]) for k in TABLE2_NAMES.values()}
-    summary["artifact_rate"] = float(np.mean(flags)) if flags else None
+    rows = material_rows(model, test, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
+                         trivial=trivial)
+    summary: dict[str, Any] = {k: _mean([r[k] for r in rows]) for k in M.TABLE2_KEYS}
+    summary["artifact_rate"] = float(np.mean([r["artifact"] for r in rows])) if rows else None
     summary.update(_beside_trivial(rows, summary))
     quality = M.sigma_brdf_quality(rows)
     curves = quality.pop("sparsification")
@@ -203,7 +176,7 @@ def calibrate(model, val, per_material: list[dict[str, Any]], *, samples: int, t
     calibration.reliability on the test split (None without a fit)}."""
     from umat_al import calibration
 
-    rows, _ = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
+    rows = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
     points = [{"code": r["code"], "sigma_brdf": r["sigma_brdf"], "l_brdf": r["l_brdf"]} for r in rows]
     try:
         cal = calibration.fit([p["sigma_brdf"] for p in points], [p["l_brdf"] for p in points])

@@ -30,9 +30,9 @@ def test_identical_maps_are_perfect():
     m = stack()
     result = table2(m, m.clone())
     assert tuple(result) == TABLE2_KEYS
-    assert result["l1_specular"] == 0.0 and result["l1_roughness"] == 0.0 and result["l_brdf"] == 0.0
+    assert result["spec_l1"] == 0.0 and result["rough_l1"] == 0.0 and result["l_brdf"] == 0.0
     assert result["angular_deg"] == pytest.approx(0.0, abs=1e-6)
-    assert result["rho_specular"] == pytest.approx(1.0) and result["rho_roughness"] == pytest.approx(1.0)
+    assert result["spec_rho"] == pytest.approx(1.0) and result["rough_rho"] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("angle", [30.0, 5.0, 0.01])

@@ -165,7 +165,7 @@ def test_evaluate_measures_the_trivial_predictor_and_sigma_against_error(run, li
         assert row["trivial_angular_deg"] == pytest.approx(flat[-1]["angular_deg"], rel=1e-4)
     trivial = report["trivial"]["metrics"]
     assert trivial["l_brdf"] == pytest.approx(np.mean([f["l_brdf"] for f in flat]), rel=1e-4)
-    assert trivial["rho_roughness"] == 0.0  # a constant explains none of the truth's variation
+    assert trivial["rough_rho"] == 0.0  # a constant explains none of the truth's variation
     for key in ("l_brdf", "angular_deg"):
         assert report["skill"][key] == pytest.approx(1 - report["metrics"][key] / trivial[key])
     assert set(QUALITY_KEYS) <= set(report) and report["topk_k"] == 4  # round(14 / 4)

@@ -293,9 +293,8 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
         assert row["trivial_l_brdf"] == pytest.approx(flat[row["code"]]["l_brdf"], rel=1e-4)
         assert row["trivial_angular_deg"] == pytest.approx(flat[row["code"]]["angular_deg"], rel=1e-4)
     test = metrics["test"]
-    for name, key in (("l_brdf", "l_brdf"), ("angular_deg", "angular_deg"), ("rough_l1", "l1_roughness"),
-                      ("spec_l1", "l1_specular")):
-        assert test[f"trivial_{name}"] == pytest.approx(np.mean([f[key] for f in flat.values()]), rel=1e-4)
+    for name in ("l_brdf", "angular_deg", "rough_l1", "spec_l1"):
+        assert test[f"trivial_{name}"] == pytest.approx(np.mean([f[name] for f in flat.values()]), rel=1e-4)
     for name in ("l_brdf", "angular_deg"):
         assert test[f"skill_{name}"] == pytest.approx(1 - test[name] / test[f"trivial_{name}"])
     assert set(QUALITY_KEYS) <= set(test) and test["topk_k"] == 1  # 4 test materials: max(1, round(4 / 4))

@@ -139,7 +139,7 @@ def test_validation_metrics_and_heldout_record(tmp_path, pairs):
     cfg = TrainConfig(steps=2, adversarial=False, **{**FAST, "val_every": 2})
     result = train(pairs[:10], tmp_path / "run", cfg, val_pairs=pairs[10:], progress=False)
     assert [v["step"] for v in result.val_history] == [2]
-    assert {"l_brdf", "angular_deg", "rho_roughness"} <= set(result.val_history[0])
+    assert {"l_brdf", "angular_deg", "rough_rho"} <= set(result.val_history[0])
     record = json.loads((tmp_path / "run" / "heldout.json").read_text())
     assert record["held_out"] == [p.code for p in pairs[10:]] and len(record["train"]) == 10
 

@@ -16,14 +16,12 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from umat_al.calibration import expected_error
-from umat_al.checkpoint import HELDOUT
 from umat_al.errors import UmatError
 from umat_al.io import atomic
 
@@ -277,95 +275,3 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
         result.update(expected_l_brdf=expected, expected_low=low, expected_high=high, expected_level=calibration.level)
     write_json_atomic(out / "result.json", result)
     return result
-
-
-def held_out_pairs(pairs: list, run_dir, *, codes_file=None) -> list:
-    """The pairs a run may be evaluated on: its held-out codes (or those of `codes_file`)."""
-    import json
-    from pathlib import Path
-
-
-    path = Path(run_dir) / HELDOUT
-    try:
-        record = json.loads(path.read_text())
-        held, trained = record["held_out"], set(record["train"])
-    except (OSError, ValueError, KeyError) as e:
-        raise UmatError(f"{path}: cannot read the run's held-out codes ({e}); was {run_dir} made by "
-                        f"`umat-al train`?") from None
-    if codes_file is not None:
-        held = [c.strip() for c in Path(codes_file).read_text().splitlines()
-                if c.strip() and not c.lstrip().startswith("#")]
-    leaked = sorted(set(held) & trained)
-    if leaked:
-        raise UmatError(f"refusing to evaluate on {len(leaked)} code(s) the model was trained on: "
-                        f"{', '.join(leaked[:10])}{' …' if len(leaked) > 10 else ''}")
-    by_code = {p.code: p for p in pairs}
-    absent = [c for c in held if c not in by_code]
-    if absent:
-        raise UmatError(f"{len(absent)} held-out code(s) are not in the library: {', '.join(absent[:10])}")
-    if not held:
-        raise UmatError(f"{run_dir} has no held-out codes to evaluate; pass --codes-file")
-    return [by_code[c] for c in held]
-
-
-def trivial_levels(pairs: list, run_dir) -> tuple[float, float] | None:
-    """The trivial predictor's (roughness, specular) for a run: the means, over those of the
-    library `pairs` it was trained on (heldout.json's "train" codes), of each material's measured
-    maps; None when the library holds none of them (a run evaluated on another library)."""
-    import json
-    from pathlib import Path
-
-    from umat_al import mapio
-    from umat_al.metrics import stack_means
-
-    path = Path(run_dir) / HELDOUT
-    try:
-        trained = set(json.loads(path.read_text())["train"])
-    except (OSError, ValueError, KeyError) as e:
-        raise UmatError(f"{path}: cannot read the run's training codes ({e}); was {run_dir} made by "
-                        f"`umat-al train`?") from None
-    maps = [p.maps for p in pairs if p.code in trained]
-    return stack_means(mapio.read_maps(m).to_array() for m in maps) if maps else None
-
-
-def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, tile: int = 512,
-                   overlap: int = 64, seed: int = 0, trivial: tuple[float, float] | None = None,
-                   progress: Callable[[int, int, dict], None] | None = None) -> dict:
-    """Table-2 metrics (means), artifact rate and how well σ_BRDF tracks L_BRDF over `pairs`
-    (umat_al.metrics.sigma_brdf_quality: Pearson, Spearman, AUSE, top-k capture; the curves
-    under "sparsification").
-
-    With `trivial` = (roughness, specular) (`trivial_levels`), the trivial predictor is measured
-    on the same pairs: "trivial" holds its means, "skill" 1 − metric/trivial for SKILL_KEYS, and
-    each per-material row its trivial_l_brdf and trivial_angular_deg; without it, those are None.
-    `progress(done, total, row)` is called after each material."""
-    if not pairs:
-        raise UmatError("nothing to evaluate: the list of materials is empty")
-    from umat_al.data import load_pair
-    from umat_al.metrics import (SKILL_KEYS, TABLE2_KEYS, artifacts, sigma_brdf_quality, skill, table2,
-                                 trivial_maps)
-
-    rows, baseline = [], []
-    for i, pair in enumerate(pairs):
-        scan, maps, ppi = load_pair(pair)
-        pred = predict_tiled(model, scan, tile=tile, overlap=overlap, samples=samples, seed=seed)
-        gt, p = torch.from_numpy(maps), torch.from_numpy(pred.maps)  # mc_predict's: the deterministic one
-        flat = table2(gt, trivial_maps(gt, *trivial)) if trivial is not None else dict.fromkeys(TABLE2_KEYS)
-        baseline.append(flat)
-        row = {"code": pair.code, "family": pair.family, **table2(gt, p),
-               "trivial_l_brdf": flat["l_brdf"], "trivial_angular_deg": flat["angular_deg"],
-               "artifact": bool(artifacts(torch.from_numpy(scan), p, ppi=ppi)["artifact"]),
-               "sigma_brdf": pred.sigma_brdf, **{f"sigma_{k}": v for k, v in (pred.sigma_means or {}).items()}}
-        rows.append(row)
-        if progress is not None:
-            progress(i + 1, len(pairs), row)
-    means = {k: float(np.mean([r[k] for r in rows])) for k in TABLE2_KEYS}
-    flat_means = ({k: float(np.mean([b[k] for b in baseline])) for k in TABLE2_KEYS} if trivial is not None
-                  else dict.fromkeys(TABLE2_KEYS))
-    quality = sigma_brdf_quality(rows)
-    return {"n": len(rows), "samples": samples, "metrics": means,
-            "artifact_rate": float(np.mean([r["artifact"] for r in rows])),
-            "trivial": {**dict(zip(("roughness", "specular"), trivial or (None, None))), "metrics": flat_means},
-            "skill": {k: skill(means[k], flat_means[k]) for k in SKILL_KEYS},
-            "sparsification": quality.pop("sparsification"), **quality,
-            "per_material": rows}

@@ -28,8 +28,9 @@ import torch.nn.functional as F
 from umat_al.errors import BadMaps
 from umat_al.render import GREY_ALBEDO, LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
-#: table2's keys, in the paper's column order (ρ^S, ρ^R, L∠, L1^S, L1^R, L_BRDF).
-TABLE2_KEYS = ("rho_specular", "rho_roughness", "angular_deg", "l1_specular", "l1_roughness", "l_brdf")
+#: table2's keys, in the paper's column order (ρ^S, ρ^R, L∠, L1^S, L1^R, L_BRDF): the one vocabulary of
+#: every output (`umat-al evaluate`, Round.metrics, report.json, the experiment, the benches).
+TABLE2_KEYS = ("spec_rho", "rough_rho", "angular_deg", "spec_l1", "rough_l1", "l_brdf")
 #: (t1, t2, t3) per map, from the paper's text (§6.2).
 ARTIFACT_THRESHOLDS = {"specular": (0.01, 1.41, 1.33), "roughness": (0.01, 0.99, 3.12)}
 #: Box-filter side = BOX_PER_INCH · PPI pixels; PPI unknown -> DEFAULT_PPI (the paper's scans).
@@ -114,11 +115,11 @@ def table2(gt: torch.Tensor, pred: torch.Tensor) -> dict[str, float]:
     if gt.shape != pred.shape or gt.ndim != 3 or gt.shape[0] != 5:
         raise BadMaps(f"table2: need two (5,H,W) stacks of the same shape, got {tuple(gt.shape)} and {tuple(pred.shape)}")
     return {
-        "rho_specular": pearson(gt[4], pred[4]),
-        "rho_roughness": pearson(gt[3], pred[3]),
+        "spec_rho": pearson(gt[4], pred[4]),
+        "rough_rho": pearson(gt[3], pred[3]),
         "angular_deg": angular_error_deg(gt[:3], pred[:3]),
-        "l1_specular": l1(gt[4], pred[4]),
-        "l1_roughness": l1(gt[3], pred[3]),
+        "spec_l1": l1(gt[4], pred[4]),
+        "rough_l1": l1(gt[3], pred[3]),
         "l_brdf": l_brdf(gt, pred),
     }
 

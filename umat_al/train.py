@@ -44,7 +44,7 @@ from umat_al.losses import LossConfig, discriminator_loss, generator_loss, l1_pe
 PROGRESS_ONLY = ("val_every", "ckpt_every", "log_every")
 SCHEDULES = ("constant", "cosine")
 #: What model selection may minimise: keys of `validate` (lower is better).
-SELECT_ON = ("l1", "l_brdf", "angular_deg", "l1_roughness", "l1_specular")
+SELECT_ON = ("l1", "l_brdf", "angular_deg", "rough_l1", "spec_l1")
 #: Layout of the models and batches while training: channels-last convolutions are ~20% faster
 #: on CPU (oneDNN) for the tiny preset (bench/bench_train_step.py prints the ratio).
 MEMORY_FORMAT = torch.channels_last

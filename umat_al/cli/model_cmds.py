@@ -123,7 +123,7 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
     """
     from umat_al.checkpoint import load_generator
     from umat_al.data import read_library
-    from umat_al.infer import evaluate_pairs, held_out_pairs, trivial_levels
+    from umat_al.evaluation import evaluate_pairs, held_out_pairs, trivial_levels
 
     generator = load_generator(model)
     library = read_library(data_dir)

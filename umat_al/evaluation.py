@@ -1,0 +1,115 @@
+"""Measuring a trained generator on measured materials: one row per material, one vocabulary.
+
+`material_row` predicts one material (tiled, MC-Dropout σ on a pixel grid where `pixels` is
+given) and measures it against its measured maps: the Table-2 metrics under
+`umat_al.metrics.TABLE2_KEYS` (the names every output uses: `umat-al evaluate`, Round.metrics,
+report.json, the experiment), the trivial predictor's (flat normals, given roughness and
+specular) under trivial_*, the artifact flag and σ.  `evaluate_pairs` summarises rows for
+`umat-al evaluate`; `pipelines.evaluation` summarises the same rows for a round.
+`held_out_pairs` and `trivial_levels` read what a training run held out and trained on.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from umat_al import io, mapio
+from umat_al.checkpoint import HELDOUT
+from umat_al.errors import UmatError
+from umat_al.infer import predict_tiled
+from umat_al.metrics import (SKILL_KEYS, TABLE2_KEYS, artifacts, sigma_brdf_quality, skill, stack_means, table2,
+                             trivial_maps)
+
+def held_out_pairs(pairs: list, run_dir, *, codes_file=None) -> list:
+    """The pairs a run may be evaluated on: its held-out codes (or those of `codes_file`)."""
+    path = Path(run_dir) / HELDOUT
+    try:
+        record = json.loads(path.read_text())
+        held, trained = record["held_out"], set(record["train"])
+    except (OSError, ValueError, KeyError) as e:
+        raise UmatError(f"{path}: cannot read the run's held-out codes ({e}); was {run_dir} made by "
+                        f"`umat-al train`?") from None
+    if codes_file is not None:
+        held = [c.strip() for c in Path(codes_file).read_text().splitlines()
+                if c.strip() and not c.lstrip().startswith("#")]
+    leaked = sorted(set(held) & trained)
+    if leaked:
+        raise UmatError(f"refusing to evaluate on {len(leaked)} code(s) the model was trained on: "
+                        f"{', '.join(leaked[:10])}{' …' if len(leaked) > 10 else ''}")
+    by_code = {p.code: p for p in pairs}
+    absent = [c for c in held if c not in by_code]
+    if absent:
+        raise UmatError(f"{len(absent)} held-out code(s) are not in the library: {', '.join(absent[:10])}")
+    if not held:
+        raise UmatError(f"{run_dir} has no held-out codes to evaluate; pass --codes-file")
+    return [by_code[c] for c in held]
+
+
+def trivial_levels(pairs: list, run_dir) -> tuple[float, float] | None:
+    """The trivial predictor's (roughness, specular) for a run: the means, over those of the
+    library `pairs` it was trained on (heldout.json's "train" codes), of each material's measured
+    maps; None when the library holds none of them (a run evaluated on another library)."""
+    path = Path(run_dir) / HELDOUT
+    try:
+        trained = set(json.loads(path.read_text())["train"])
+    except (OSError, ValueError, KeyError) as e:
+        raise UmatError(f"{path}: cannot read the run's training codes ({e}); was {run_dir} made by "
+                        f"`umat-al train`?") from None
+    maps = [p.maps for p in pairs if p.code in trained]
+    return stack_means(mapio.read_maps(m).to_array() for m in maps) if maps else None
+
+
+def material_row(model: torch.nn.Module, code: str, family: str, scan_path, maps_path, *, samples: int,
+                 tile: int, overlap: int, seed: int = 0, pixels: int | None = None,
+                 trivial: tuple[float, float] | None = None) -> dict[str, Any]:
+    """One material measured: code, family, TABLE2_KEYS, trivial_{TABLE2_KEYS} (None without
+    `trivial` = (roughness, specular)), artifact, sigma_brdf and sigma_{map} (None without σ)."""
+    scan = io.read_scan(scan_path)
+    stack = mapio.read_maps(maps_path)
+    mapio.check_same_size(scan, stack, source=f"{code} ({Path(scan_path).name}, {Path(maps_path).name})")
+    gt = torch.from_numpy(np.ascontiguousarray(stack.validate(str(maps_path)).normalised().to_array()))
+    pred = predict_tiled(model, scan.rgb, tile=tile, overlap=overlap, samples=samples, seed=seed,
+                         pixels=pixels or None)
+    est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))  # the deterministic prediction
+    flat = table2(gt, trivial_maps(gt, *trivial)) if trivial is not None else dict.fromkeys(TABLE2_KEYS)
+    return {"code": code, "family": family, **table2(gt, est), **{f"trivial_{k}": v for k, v in flat.items()},
+            "artifact": bool(artifacts(torch.from_numpy(np.ascontiguousarray(scan.rgb, dtype=np.float32)), est,
+                                       ppi=scan.ppi)["artifact"]),
+            "sigma_brdf": pred.sigma_brdf, **{f"sigma_{k}": v for k, v in (pred.sigma_means or {}).items()}}
+
+
+def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, tile: int = 512,
+                   overlap: int = 64, seed: int = 0, trivial: tuple[float, float] | None = None,
+                   progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Table-2 metrics (means), artifact rate and how well σ_BRDF tracks L_BRDF over `pairs`
+    (umat_al.data.Pair; umat_al.metrics.sigma_brdf_quality: Pearson, Spearman, AUSE, top-k
+    capture; the curves under "sparsification").
+
+    With `trivial` = (roughness, specular) (`trivial_levels`), the trivial predictor is measured
+    on the same pairs: "trivial" holds its means, "skill" 1 − metric/trivial for SKILL_KEYS, and
+    each per-material row its trivial_* metrics; without it, those are None.
+    `progress(done, total, row)` is called after each material."""
+    if not pairs:
+        raise UmatError("nothing to evaluate: the list of materials is empty")
+    rows = []
+    for i, pair in enumerate(pairs):
+        rows.append(material_row(model, pair.code, pair.family, pair.scan, pair.maps, samples=samples, tile=tile,
+                                 overlap=overlap, seed=seed, trivial=trivial))
+        if progress is not None:
+            progress(i + 1, len(pairs), rows[-1])
+    means = {k: float(np.mean([r[k] for r in rows])) for k in TABLE2_KEYS}
+    flat_means = ({k: float(np.mean([r[f"trivial_{k}"] for r in rows])) for k in TABLE2_KEYS} if trivial is not None
+                  else dict.fromkeys(TABLE2_KEYS))
+    quality = sigma_brdf_quality(rows)
+    return {"n": len(rows), "samples": samples, "metrics": means,
+            "artifact_rate": float(np.mean([r["artifact"] for r in rows])),
+            "trivial": {**dict(zip(("roughness", "specular"), trivial or (None, None))), "metrics": flat_means},
+            "skill": {k: skill(means[k], flat_means[k]) for k in SKILL_KEYS},
+            "sparsification": quality.pop("sparsification"), **quality,
+            "per_material": rows}
