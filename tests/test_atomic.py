@@ -181,7 +181,7 @@ def test_every_file_a_round_writes_follows_the_umask(tmp_path, library, umask): 
     prediction with its model: every file and folder in the runs folder, the prediction's and
     the store's (read-only: 0444 & ~umask) have the umask's permissions."""
     from umat_al.checkpoint import load_generator
-    from umat_al.infer import save_prediction
+    from umat_al.prediction_files import save_prediction
 
     cat = make_lab(tmp_path, library)
     assert cli(cat, "round", "run").exit_code == 0

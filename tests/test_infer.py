@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from umat_al.errors import UmatError
-from umat_al.infer import blend_window, owners, predict_tiled, relight, tile_starts
+from umat_al.infer import blend_window, owners, predict_tiled, tile_starts
+from umat_al.prediction_files import relight
 from umat_al.model import build_generator
 from umat_al.uncertainty import gather_pixels, mc_predict, stratified_pixels
 

@@ -2,7 +2,7 @@
 
 What the maps mean here (`umat_al.render`): f = X/π + D·G·F / (4 (n·l)(n·v)), isotropic GGX with
 α = roughness², separable Smith G, Schlick F with F0 = 0.08 · specular; X, the diffuse albedo, is
-the scan (linear RGB), as in `umat_al.infer.relight`.  Every target model below is a metallic-0
+the scan (linear RGB), as in `umat_al.prediction_files.relight`.  Every target model below is a metallic-0
 dielectric with a diffuse base and one GGX lobe, so the conversion is:
 
 - base colour: the scan -> standard_surface base_color (base = 1), glTF baseColorTexture, Mitsuba

@@ -79,7 +79,7 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
     from umat_al import calibration
     from umat_al.checkpoint import CALIBRATION, load_generator
     from umat_al.errors import UmatError
-    from umat_al.infer import save_prediction
+    from umat_al.prediction_files import save_prediction
 
     stems = [p.stem for p in scans]
     repeated = sorted({s for s in stems if stems.count(s) > 1})
