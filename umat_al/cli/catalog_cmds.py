@@ -99,8 +99,7 @@ def import_scans(paths: Paths = None,
 
             raise ScannerError("--device auto: no USB scanner is connected (see `umat-al scanner list`); "
                                "pass --device 'NAME' to record one by hand")
-    cat = open_catalog(db, store)
-    with _progress(_count(paths, manifest), "scans") as bar:
+    with open_catalog(db, store) as cat, _progress(_count(paths, manifest), "scans") as bar:
         task = bar.add_task("", total=_count(paths, manifest) or None)
         summary = run(cat, paths or [], family=family, manifest=manifest, device=device,
                       progress=lambda k: bar.advance(task, k))
@@ -120,8 +119,7 @@ def import_measurements(paths: Paths = None, manifest: Manifest = None,
     from catalog.db import open_catalog
     from pipelines.importing import import_measurements as run
 
-    cat = open_catalog(db, store)
-    with _progress(_count(paths, manifest), "measurements") as bar:
+    with open_catalog(db, store) as cat, _progress(_count(paths, manifest), "measurements") as bar:
         task = bar.add_task("", total=_count(paths, manifest) or None)
         summary = run(cat, paths or [], manifest=manifest, instrument=instrument,
                       progress=lambda k: bar.advance(task, k))
@@ -168,8 +166,7 @@ def status(db: DbOption = None, store: StoreOption = None, as_json: JsonOption =
     from catalog import queries
     from catalog.db import open_catalog, shown
 
-    cat = open_catalog(db, store)
-    with cat.session() as s:
+    with open_catalog(db, store) as cat, cat.session() as s:
         rows = queries.status(s)
     if as_json:
         console.print_json(json.dumps([asdict(r) for r in rows]))
@@ -199,8 +196,8 @@ def fsck(repair: Annotated[bool, typer.Option(
     from catalog.store import TEMP_DIR
     from pipelines.workspace import model_weights
 
-    cat = open_catalog(db, store)
-    report = run(cat, outside=model_weights(cat), repair=repair)
+    with open_catalog(db, store) as cat:
+        report = run(cat, outside=model_weights(cat), repair=repair)
     problems = len(report.missing) + len(report.corrupt)
     if as_json:
         console.print_json(json.dumps({"checked": report.checked, "missing": report.missing,
@@ -260,8 +257,7 @@ def family_add(name: str, group: Annotated[str, typer.Option("--group", help="wo
     from catalog.db import open_catalog
     from catalog.models import add_family
 
-    cat = open_catalog(db, store)
-    with cat.transaction(actor="cli") as tx:
+    with open_catalog(db, store) as cat, cat.transaction(actor="cli") as tx:
         add_family(tx.session, name, group)
         tx.event("family.add", name, group=group)
     console.print(f"added family {name} ({group})")
