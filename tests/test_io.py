@@ -185,6 +185,19 @@ def test_preview_is_8bit_png(tmp_path):
         assert np.abs(px.astype(np.float32) - expected).max() <= 1
 
 
+def png_colour_chunks(path) -> set[bytes]:
+    """The colour chunks of a PNG file (sRGB, gAMA, cHRM, iCCP)."""
+    data = path.read_bytes()
+    return {c for c in (b"sRGB", b"gAMA", b"cHRM", b"iCCP") if c in data}
+
+
+def test_a_colour_preview_is_tagged_srgb_and_a_data_preview_is_not(tmp_path):
+    """Outside tools read a PNG tagged sRGB as colour and decode it: maps and σ must carry no tag."""
+    arr = ramp(16, 16)
+    assert b"sRGB" in png_colour_chunks(io.write_preview(tmp_path / "scan.png", arr))
+    assert png_colour_chunks(io.write_preview(tmp_path / "normal.png", arr, srgb=False)) == set()
+
+
 # -- map stacks -----------------------------------------------------------------------------------
 
 def stack(h: int = 20, w: int = 28) -> MapStack:
@@ -236,6 +249,7 @@ def test_normals_encoding_and_plus_y_up(tmp_path):
     # the left column is tilted up the image: n_y > 0, stored green > 0.5, same rows (no flip)
     assert ref.normals[1, :, 0].min() > 0.3 and rgb[1, :, 0].min() > 0.65
     assert mapio.read_maps(normal_png).normals[1, :, 0].min() > 0.3
+    assert all(png_colour_chunks(p) == set() for p in mapio.write_maps(tmp_path / "m.png", ref))  # data, not colour
 
 
 def test_read_maps_normalises(tmp_path):

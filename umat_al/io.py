@@ -459,10 +459,19 @@ def write_oiio(path: Path, fmt: str, spec: oiio.ImageSpec, pixels: np.ndarray) -
     return atomic_image(path, write)
 
 
-def oiio_spec(arr: np.ndarray, fmt: str, bits: int) -> oiio.ImageSpec:
+#: The colour space of data (maps, σ): OIIO's PNG writer then writes no sRGB/gAMA chunk; without
+#: it, it tags every PNG sRGB, and outside tools (Blender, glTF viewers) would decode a normal map.
+DATA_COLORSPACE = "raw"
+
+
+def oiio_spec(arr: np.ndarray, fmt: str, bits: int, *, data: bool = False) -> oiio.ImageSpec:
+    """The spec of a (C,H,W) array; `data`: not colour (maps, σ), tagged as such."""
     c, h, w = arr.shape
     pixel = {(8, False): "uint8", (16, False): "uint16", (16, True): "half", (32, True): "float"}
-    return oiio.ImageSpec(w, h, c, pixel[bits, fmt == "openexr"])
+    spec = oiio.ImageSpec(w, h, c, pixel[bits, fmt == "openexr"])
+    if data:
+        spec.attribute("oiio:ColorSpace", DATA_COLORSPACE)
+    return spec
 
 
 def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi: float | None = 1000.0,
@@ -500,14 +509,15 @@ def write_scan(path: str | os.PathLike, rgb: np.ndarray, *, bits: int = 16, ppi:
 
 
 def write_preview(path: str | os.PathLike, arr: np.ndarray, *, srgb: bool = True) -> Path:
-    """An 8-bit PNG of a (3,H,W) or (1,H,W) array in [0,1] (clipped; NaN -> 0); sRGB-encoded if srgb."""
+    """An 8-bit PNG of a (3,H,W) or (1,H,W) array in [0,1] (clipped; NaN -> 0); sRGB-encoded and
+    tagged so if srgb, else data (no colour chunk)."""
     path = Path(path)
     _format_for(path, (".png",))
     arr = np.asarray(arr, dtype=np.float32)
     if arr.ndim != 3 or arr.shape[0] not in (1, 3):
         raise ValueError(f"preview array has shape {arr.shape}, expected (3, H, W) or (1, H, W)")
     arr = np.clip(np.nan_to_num(arr, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    spec = oiio_spec(arr, "png", 8)
+    spec = oiio_spec(arr, "png", 8, data=not srgb)
     if srgb:
         arr = linear_to_srgb(arr)
         spec.attribute("oiio:ColorSpace", "srgb_rec709_scene")

@@ -127,7 +127,7 @@ def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) 
     encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
     written = []
     for target, arr in zip(_map_paths(path), (encoded, stack.roughness, stack.specular)):
-        written.append(write_oiio(target, fmt, oiio_spec(arr, fmt, 16), quantise(arr, 16, fmt)))
+        written.append(write_oiio(target, fmt, oiio_spec(arr, fmt, 16, data=True), quantise(arr, 16, fmt)))
     return written
 
 
