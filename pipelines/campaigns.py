@@ -8,6 +8,9 @@ labelled for a campaign depends on its `labels` setting:
 - ``campaign`` (experiments that run several campaigns on one catalog): only the materials
   this campaign requested and that have since been measured, so one strategy's picks do not
   leak into another's training set.
+
+A campaign is finished when the round of its last budget is done, or earlier, when its stopping
+rule stopped it (`stop_of`; the rule is pipelines.stopping, checked by pipelines.rounds).
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from catalog.db import Catalog
 from catalog.errors import CatalogConflict
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
 from catalog.names import check_campaign_name
-from pipelines.recipe import check_settings
+from pipelines.recipe import check_settings, setting
+from pipelines.stopping import describe as describe_rule
 from umat_al.errors import UmatError
 from umat_al.sizes import PRESETS
 from umat_al.strategies import get_strategy
@@ -83,6 +87,24 @@ COLD_START = "cold_start"
 def is_final(camp: Campaign, rnd: Round) -> bool:
     """The last budget's round: it trains and evaluates but selects nothing."""
     return rnd.strategy != COLD_START and rnd.budget >= max(camp.budgets)
+
+
+def stop_of(rnd: Round | None) -> dict[str, Any] | None:
+    """The stopping rule's verdict (Round.metrics["stop"], pipelines.stopping) where it stopped the
+    campaign at `rnd`, its current round; None where it did not."""
+    stop = ((rnd.metrics or {}).get("stop") or {}) if rnd is not None else {}
+    return {"round": rnd.index, "budget": rnd.budget, **stop} if stop.get("stop") and rnd.state == "done" else None
+
+
+def is_finished(camp: Campaign, rnd: Round | None) -> bool:
+    """Whether the campaign whose current round is `rnd` will do nothing more: its final round is
+    done, or its stopping rule stopped it."""
+    return rnd is not None and rnd.state == "done" and (is_final(camp, rnd) or stop_of(rnd) is not None)
+
+
+def stop_rule(camp: Campaign) -> str:
+    """The campaign's stopping rule in words (its settings, pipelines.stopping)."""
+    return describe_rule(setting(camp, "min_improvement"), setting(camp, "target_lbrdf"), setting(camp, "stopping"))
 
 
 def next_budget(camp: Campaign, rnd: Round) -> float | None:
@@ -210,6 +232,8 @@ class CampaignInfo:
     pool: int
     last_metrics: dict[str, Any] | None
     lease_holder: str | None
+    stop_rule: str = ""
+    stopped: dict[str, Any] | None = None  # where and why its stopping rule stopped it (stop_of)
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -230,7 +254,8 @@ def describe(session: Session, camp: Campaign) -> CampaignInfo:
                         labels=(camp.settings or {}).get("labels", "catalog"),
                         state="new" if rnd is None else rnd.state, round=None if rnd is None else rnd.index,
                         budget=None if rnd is None else rnd.budget, labeled=len(p.labeled), pool=p.size,
-                        last_metrics=last, lease_holder=camp.lease_holder)
+                        last_metrics=last, lease_holder=camp.lease_holder, stop_rule=stop_rule(camp),
+                        stopped=stop_of(rnd))
 
 
 def list_campaigns(cat: Catalog) -> list[CampaignInfo]:

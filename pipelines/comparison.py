@@ -8,7 +8,10 @@ the pairs share it), its mean over seeds, a 95% t-interval over seeds (training 
 the paired bootstrap interval over test materials pooled over seeds (test-split noise); the
 difference is "clear" when every interval there is excludes 0.  The headline
 (`match_shares`): the share of the pool σ_BRDF needs to match random's L_BRDF at each budget,
-by linear interpolation on σ_BRDF's mean curve.
+by linear interpolation on σ_BRDF's mean curve.  Per strategy, where the campaign's stopping
+rule would have stopped each seed (`pipelines.stopping.would_stop`, post hoc on the same test
+L_BRDF; the experiment's campaigns run every budget) and what that model cost in measurements
+beside measuring everything.
 """
 
 from __future__ import annotations
@@ -29,9 +32,11 @@ from catalog.names import safe_child
 from pipelines import plots
 from pipelines.report import dump_json, fmt, render
 from pipelines.campaigns import COLD_START
+from pipelines.recipe import DEFAULTS, setting
 from pipelines.seed_stats import (bootstrap_mean, excludes_zero, finite, match_share, over_seeds,
                                   paired_differences, t_interval)
 from pipelines.shared_models import reused
+from pipelines.stopping import would_stop
 from pipelines.workspace import round_dir, runs_dir
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
@@ -103,7 +108,8 @@ def _facts(s, unit: Unit, camp: Campaign, rounds: list[Round], pts: list[dict]) 
              for k in ("train_s", "evaluate_s", "score_s", "select_s")}
     return {"strategy": unit.strategy, "seed": unit.seed, "budgets": list(camp.budgets), "preset": camp.preset,
             "steps": camp.steps, "rounds": len(rounds), "state": rounds[-1].state if rounds else "new",
-            "last_budget": pts[-1]["budget"] if pts else None, "cold_start": picks, **spent}
+            "last_budget": pts[-1]["budget"] if pts else None, "cold_start": picks,
+            "min_improvement": setting(camp, "min_improvement"), **spent}
 
 
 def read_runs(cat: Catalog, units: list[Unit]) -> tuple[dict[str, dict], dict[str, dict[str, list[dict]]]]:
@@ -293,6 +299,7 @@ def assemble(name: str, url: str, facts: dict[str, dict], runs: dict[str, dict[s
             "match_random": match, "headline": headline(match.get(METHOD), len(seeds)),
             "cold_start": colds, "same_cold_start": all(colds.values()) if colds else None,
             "shared_models": shared, "cost": _cost(facts, shared),
+            "stopping": would_stop(runs, facts, pool=pool, default=DEFAULTS["min_improvement"]),
             "finished": bool(facts) and all(f["state"] == "done" and f["last_budget"] == max(f["budgets"])
                                             for f in facts.values())}
     data["summary"] = _summary(data)

@@ -17,6 +17,10 @@ it again (`pipelines.shared_models`).  With one seed the campaigns are named
 Each campaign records the experiment's name and seeds in its settings (`"experiment"`), so a
 run with other seeds for an existing experiment is refused.
 
+The campaigns are not judged by the stopping rule (setting `stopping` false, unless `--set`
+says otherwise): every strategy reaches every budget, and the comparison says, post hoc, where
+the rule would have stopped each one.
+
 Run again, it carries on where it stopped (finished rounds are not redone) and rewrites the
 comparison report: `runs_dir(cat)/experiment-<name>/experiment_report.html` and `.json`
 (`pipelines.comparison`).
@@ -41,7 +45,8 @@ from catalog.errors import BadName
 from catalog.names import check_campaign_name
 from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
-from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign, is_final
+from pipelines.campaigns import (DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign,
+                                 is_finished)
 from pipelines.comparison import METHOD, Unit, write_report
 from pipelines.importing import import_measurements, import_scans
 from pipelines.rounds import run as run_rounds
@@ -53,6 +58,9 @@ Log = Callable[[str], None]
 BASELINE = "random"
 #: The key of Campaign.settings that says which experiment (name, seeds) a campaign belongs to.
 EXPERIMENT_KEY = "experiment"
+#: What an experiment's campaigns have unless its settings say otherwise: run every budget (the
+#: comparison says where the stopping rule would have stopped them).
+CAMPAIGN_SETTINGS = {"stopping": False}
 #: The environment variable that gives a worker process its catalog's URL.
 WORKER_DB = "UMAT_AL_EXPERIMENT_DB"
 
@@ -242,7 +250,7 @@ def _wanted(config: ExperimentConfig, steps: int, seed: int) -> dict[str, Any]:
     """The settings a campaign of this experiment with `seed` has (what a re-run compares)."""
     record = {"name": config.experiment, "seeds": config.seed_list}
     return {"budgets": [float(b) for b in config.budgets], "preset": config.preset, "steps": steps, "seed": seed,
-            "settings": {"labels": "campaign", **config.settings, EXPERIMENT_KEY: record}}
+            "settings": {"labels": "campaign", **CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: record}}
 
 
 def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
@@ -250,6 +258,8 @@ def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
     settings = dict(camp.settings or {})
     if EXPERIMENT_KEY not in settings and len(want["settings"][EXPERIMENT_KEY]["seeds"]) == 1:
         settings[EXPERIMENT_KEY] = want["settings"][EXPERIMENT_KEY]  # made before seeds were recorded
+    for key, value in CAMPAIGN_SETTINGS.items():  # made before the stopping rule: never judged by it
+        settings.setdefault(key, value)
     return {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset, "steps": camp.steps,
             "seed": camp.seed, "settings": settings}
 
@@ -267,22 +277,36 @@ def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) 
         if camp is None:
             create_campaign(cat, unit.campaign, strategy=unit.strategy, budgets=config.budgets,
                             preset=config.preset, steps=steps, seed=unit.seed, labels="campaign",
-                            settings={**config.settings, EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]},
+                            settings={**CAMPAIGN_SETTINGS, **config.settings,
+                                      EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]},
                             actor="experiment")
             log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})")
         elif have != want or strategy != unit.strategy:
             differ = ", ".join(f"{k} {have[k]} (asked: {want[k]})" for k in want if have[k] != want[k])
             raise ExperimentMismatch(f"campaign {unit.campaign} exists with other settings: {differ or strategy}; "
                                      f"re-run with the same settings to carry on, or pick another --name or --db")
+        else:
+            _record_campaign_settings(cat, unit.campaign)
     return units
 
 
+def _record_campaign_settings(cat: Catalog, name: str) -> None:
+    """Write CAMPAIGN_SETTINGS into a campaign made before them (e.g. before the stopping rule),
+    so that its rounds, not only the comparison of settings, run as the experiment's do."""
+    with cat.transaction(actor="experiment") as tx:
+        camp = tx.session.scalar(select(Campaign).where(Campaign.name == name))
+        missing = {k: v for k, v in CAMPAIGN_SETTINGS.items() if k not in (camp.settings or {})}
+        if missing:
+            camp.settings = {**(camp.settings or {}), **missing}
+            tx.event("campaign.settings", name, **missing)
+
+
 def _finished(cat: Catalog, name: str) -> bool:
-    """Whether the campaign has done the round of its last budget."""
+    """Whether the campaign has done the round of its last budget (or its stopping rule stopped it)."""
     with cat.session() as s:
         camp = s.scalar(select(Campaign).where(Campaign.name == name))
         last = s.scalar(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index.desc()).limit(1))
-        return bool(last and last.state == "done" and is_final(camp, last))
+        return is_finished(camp, last)
 
 
 # --- driving the rounds ----------------------------------------------------------------------------

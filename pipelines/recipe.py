@@ -19,8 +19,12 @@ from umat_al.errors import UmatError
 #: budget: `epochs` passes over the materials it fits on (0: exactly `Campaign.steps` steps), at
 #: least `min_steps` and at most `Campaign.steps`; `val_fraction` of the measured pool materials
 #: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model.
+#: When to stop measuring (pipelines.stopping, where 2% is justified): the test L_BRDF improved by
+#: less than `min_improvement` over the last two rounds, or every unmeasured scan's expected
+#: L_BRDF is below `target_lbrdf` (0: either rule off); `stopping` false: never judged.
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
                             "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 2,
+                            "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
                             "train": {}}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
@@ -115,12 +119,19 @@ def check_settings(settings: dict[str, Any]) -> None:
     rules = {"epochs": (merged["epochs"], 0, None, "passes over a round's materials (0: Campaign.steps)"),
              "min_steps": (merged["min_steps"], 1, None, "the fewest steps a round trains"),
              "val_fraction": (merged["val_fraction"], 0, 0.5, "the share of the measured pool held out"),
-             "val_min": (merged["val_min"], 0, None, "the fewest validation materials")}
+             "val_min": (merged["val_min"], 0, None, "the fewest validation materials"),
+             "min_improvement": (merged["min_improvement"], 0, 1, "the share the test L_BRDF must improve by "
+                                 "over two rounds for the campaign to go on (0: that rule off)"),
+             "target_lbrdf": (merged["target_lbrdf"], 0, None, "the expected L_BRDF below which every unmeasured "
+                              "scan must be for the campaign to stop (0: no target)")}
     for key, (value, low, high, what) in rules.items():
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or value < low \
-                or (high is not None and value > high):
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) \
+                or value < low or (high is not None and value > high):
             span = f"{low}..{high}" if high is not None else f">= {low}"
             raise UmatError(f"setting {key}={value!r}: {what}, expected a number {span}")
+    if not isinstance(merged["stopping"], bool):
+        raise UmatError(f"setting stopping={merged['stopping']!r}: whether the campaign stops by its rule, "
+                        f"expected true or false")
     try:
         TrainConfig(**{**ROUND_TRAIN, **merged["train"]})
     except TypeError as e:

@@ -10,7 +10,9 @@ model does not beat it gets a red banner at the top, and so does a round evaluat
 material at all (a library too small for a test split: nothing on the page measures it).
 Pieces that are absent (a round still training, the final round that picks nothing, an older
 round evaluated before the trivial predictor and the sparsification curve were measured) are
-said so in words or shown as "—".
+said so in words or shown as "—".  Where the campaign's stopping rule judged the round before it
+picked (pipelines.stopping), the report says its verdict; where it stopped the campaign, the
+summary says why.
 """
 
 from __future__ import annotations
@@ -224,7 +226,10 @@ def _summary(d: dict) -> str:
     if any(v is not None for v in skills.values()):
         parts.append("skill over the trivial predictor "
                      + " and ".join(f"{fmt(v, 3)} on {label}" for label, v in skills.items()))
-    if d["picks"]:
+    stop = d["stop"] or {}
+    if stop.get("stop"):
+        parts.append(f"the campaign stopped here by its stopping rule, picking nothing: {stop['why']}")
+    elif d["picks"]:
         parts.append(f"picked {len(d['picks'])} for measurement"
                      + (f" (to reach {fmt(d['next_budget'])}%)" if d["next_budget"] is not None else ""))
     elif d["next_budget"] is None:
@@ -286,6 +291,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             "scores": _score_summary(s, rnd.id),
             "embedding": embedding,
             "calibration": metrics.get("calibration"),
+            "stop": metrics.get("stop"),
             "train_curve": list(metrics.get("train_curve") or []),
             "timings": timings,
             "total_s": sum(v for v in timings.values() if isinstance(v, (int, float))) if timings else None,

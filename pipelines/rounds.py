@@ -8,7 +8,11 @@ stored in the catalog before the work of the next begins:
   in one transaction.
 - scoring: σ_BRDF and per-map σ of every unlabelled pool scan, committed in batches; scans
   already scored for the round are skipped, so a restart carries on where it stopped.
-- selecting: pick enough materials to reach the next budget, in one transaction.
+- selecting: first the campaign's stopping rule (pipelines.stopping) on the evaluated rounds
+  and the σ_BRDF of the unmeasured scans, its verdict kept in Round.metrics["stop"] in one
+  transaction; where it stops the campaign, the same transaction moves the round to done and
+  nothing is picked (the campaign is then finished).  Else pick enough materials to reach the
+  next budget, in one transaction.
 - awaiting_labels: wait until every request is measured (imported) or skipped.
 - done: the next round (next budget) is created in the same transaction.
 
@@ -33,11 +37,13 @@ from sqlalchemy import select, update
 
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
-from pipelines import jobs, lease as leases
-from pipelines.campaigns import COLD_START, current_round, get_campaign, is_final, next_budget, pool, target_count
+from pipelines import jobs, lease as leases, stopping
+from pipelines.campaigns import (COLD_START, current_round, get_campaign, is_final, is_finished, next_budget, pool,
+                                 stop_of, stop_rule, target_count)
+from pipelines.recipe import setting
 from pipelines.report import write_round_report
 from pipelines.workspace import round_dir, thumb_path
-from pipelines.evaluation import round_calibration
+from pipelines.evaluation import finite, round_calibration
 from umat_al.calibration import expected_error
 from umat_al.errors import UmatError
 
@@ -57,6 +63,7 @@ class RunResult:
     state: str | None = None
     waiting_for: list[str] = field(default_factory=list)
     finished: bool = False
+    stopped: dict[str, Any] | None = None  # where and why the stopping rule stopped the campaign
     took_over: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -132,6 +139,39 @@ def _report(cat: Catalog, step: jobs.Step, rnd: Round, reported: set[int]) -> st
     return f"report: {path}"
 
 
+def _judge(cat: Catalog, step: jobs.Step) -> str:
+    """Before a scored round picks: the campaign's stopping rule on its evaluated rounds so far and
+    the σ_BRDF of the unmeasured pool scans (pipelines.stopping).  One transaction keeps the verdict
+    in Round.metrics["stop"]; where it stops, the same one moves the round to done, picking nothing.
+    A report written by hand before the stop is dropped first, so that the done round's is written
+    anew; killed anywhere, a run again judges the same rounds and scores the same way."""
+    with cat.session() as s:
+        camp, rnd = s.get(Campaign, step.campaign_id), s.get(Round, step.round_id)
+        rounds = [stopping.Evaluated(r.index, r.budget, (r.metrics.get("test") or {}).get("l_brdf"))
+                  for r in s.scalars(select(Round).where(Round.campaign_id == camp.id, Round.index <= rnd.index)
+                                     .order_by(Round.index)) if r.metrics]
+        sigmas = list(s.scalars(select(Score.sigma_brdf).join(Scan, Score.scan_id == Scan.id)
+                                .where(Score.round_id == rnd.id, Scan.material_id.in_(list(pool(s, camp).unlabeled)))))
+        verdict = stopping.judge(rounds, round_calibration(rnd.metrics), sigmas,
+                                 min_improvement=setting(camp, "min_improvement"),
+                                 target=setting(camp, "target_lbrdf"),
+                                 why_uncalibrated=((rnd.metrics or {}).get("calibration") or {}).get("why_not"))
+    if verdict.stop:
+        (round_dir(cat, step.campaign, step.index) / "report.json").unlink(missing_ok=True)
+    with cat.transaction(actor=step.actor) as tx:
+        step.lease.fence(tx.session)
+        r = tx.session.get(Round, step.round_id)
+        r.metrics = {**(r.metrics or {}), "stop": finite(verdict.as_dict())}
+        if verdict.stop:
+            r.state, r.finished_at = "done", datetime.now(timezone.utc)
+            tx.event("campaign.stop", step.campaign, round=r.index, budget=r.budget, rule=verdict.rule,
+                     why=verdict.why)
+            tx.event("round.state", f"{step.campaign}/{r.index}", state="done", stopped=verdict.rule)
+    if verdict.stop:
+        return f"round {step.index}: the campaign stops here by its stopping rule: {verdict.why}; nothing picked"
+    return f"round {step.index}: stopping rule: carry on ({verdict.why})"
+
+
 def _record_error(cat: Catalog, round_id: int, message: str | None) -> None:
     """Keep (or clear) the round's last error for `round status`: one UPDATE, its own transaction."""
     with cat.session() as s:
@@ -183,9 +223,10 @@ def run(cat: Catalog, campaign: str | None = None, *, log: Log = lambda _: None,
             raise UmatError(f"campaign {name}: {MAX_STEPS} steps without reaching a wait; the round is "
                             f"stuck in state {rnd.state!r} (see `umat-al round status`); please report this")
         with cat.session() as s:
-            rnd = current_round(s, s.get(Campaign, lease.campaign_id))
+            camp = s.get(Campaign, lease.campaign_id)
+            rnd = current_round(s, camp)
             result.round, result.state = rnd.index, rnd.state
-            result.finished = rnd.state == "done" and is_final(s.get(Campaign, lease.campaign_id), rnd)
+            result.finished, result.stopped = is_finished(camp, rnd), stop_of(rnd)
     return result
 
 
@@ -209,6 +250,8 @@ def _advance(cat: Catalog, step: jobs.Step, camp: Campaign, rnd: Round, result: 
     if rnd.state == "selecting":
         if rnd.strategy == COLD_START:
             return jobs.cold_start(step, budget=rnd.budget)
+        if setting(camp, "stopping") and "stop" not in (rnd.metrics or {}):
+            return _judge(cat, step)
         return jobs.pick(step, budget=next_budget(camp, rnd))
     if rnd.state == "awaiting_labels":
         report = _report(cat, step, rnd, reported)
@@ -321,7 +364,7 @@ def status(cat: Catalog, campaign: str | None = None) -> dict[str, Any]:
         return {"campaign": camp.name, "strategy": camp.strategy, "budgets": list(camp.budgets),
                 "round": rnd.index if rnd else None, "budget": rnd.budget if rnd else None,
                 "state": rnd.state if rnd else "new", "error": rnd.error if rnd else None,
-                "campaign_done": bool(rnd and rnd.state == "done" and is_final(camp, rnd)),
+                "campaign_done": is_finished(camp, rnd), "stopped": stop_of(rnd), "stop_rule": stop_rule(camp),
                 "labeled": len(p.labeled), "pool": p.size, "selections": counts, "waiting_for": waiting,
                 "lease": {"holder": camp.lease_holder,
                           "since": camp.lease_acquired_at.isoformat() if camp.lease_acquired_at else None,

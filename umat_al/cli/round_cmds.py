@@ -13,6 +13,7 @@ from rich import box
 from rich.table import Column, Table
 
 from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, DEFAULT_STRATEGY
+from pipelines.recipe import DEFAULTS
 from umat_al.cli import app
 from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
                                  listed, user_errors)
@@ -24,7 +25,7 @@ app.add_typer(campaigns, name="campaign")
 app.add_typer(rounds, name="round")
 
 CampaignOption = Annotated[Optional[str], typer.Option(
-    "--campaign", "-c", help="Campaign name [default: the only one].")]
+    "--campaign", "-c", help="Campaign name (default: the only one).")]
 
 
 def _say(text: str) -> None:
@@ -67,20 +68,28 @@ def campaign_create(
     labels: Annotated[str, typer.Option("--labels", help="'catalog': every measured pool material trains; "
                                         "'campaign': only this campaign's measured requests (experiments).")]
     = "catalog",
+    target_lbrdf: Annotated[Optional[float], typer.Option(
+        "--target-lbrdf", help="Stop once every unmeasured scan's expected L_BRDF (σ_BRDF read by the round's "
+                               "calibration) is below this (default: none).")] = None,
+    min_improvement: Annotated[Optional[float], typer.Option(
+        "--min-improvement", help="Stop once the test L_BRDF improves by less than this share over two rounds "
+                                  f"(0: never by that rule; default {DEFAULTS['min_improvement']:g}).")] = None,
     options: Annotated[Optional[list[str]], typer.Option(
         "--set", help="Other setting KEY=VALUE: samples, tile, overlap, score_batch, thumb_side, map_side, "
+                      "stopping=false (never stop before the last budget), "
                       "or train.KEY for the trainer (train.batch=4).")] = None,
     db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False,
 ) -> None:
     """Start an active-learning campaign (its first `round run` trains or asks for labels).
 
-    Example: umat-al campaign create lab --strategy sigma_brdf --budgets 10,20,40,60,80,100 --preset small
+    Example: umat-al campaign create lab --strategy sigma_brdf --budgets 10,20,40,60,80,100 --target-lbrdf 0.2
     """
     from catalog.db import open_catalog
     from pipelines.campaigns import create_campaign, describe, get_campaign, parse_budgets
     from pipelines.recipe import parse_settings
 
-    settings = parse_settings(options or [])
+    settings = _with_options(parse_settings(options or []), target_lbrdf=target_lbrdf,
+                             min_improvement=min_improvement)
     with open_catalog(db, store) as cat:
         create_campaign(cat, name, strategy=strategy, budgets=parse_budgets(budgets), preset=preset, steps=steps,
                         seed=seed, warm_start=warm_start, labels=labels, settings=settings)
@@ -91,14 +100,29 @@ def campaign_create(
         return
     _say(f"campaign {info.name}: {info.strategy}, budgets {','.join(f'{b:g}' for b in info.budgets)}%, "
                   f"{info.preset} × {info.steps} steps, seed {info.seed}"
-                  f"{', warm start' if info.warm_start else ''}; pool {info.pool}, {info.labeled} labelled. "
-                  f"Next: `umat-al round run --campaign {info.name}`")
+                  f"{', warm start' if info.warm_start else ''}; pool {info.pool}, {info.labeled} labelled; "
+                  f"{info.stop_rule}. Next: `umat-al round run --campaign {info.name}`")
+
+
+def _with_options(settings: dict, **options: float | None) -> dict:
+    """Campaign settings with the options that name one (--target-lbrdf): a value given both ways
+    must agree."""
+    from umat_al.errors import UmatError
+
+    for key, value in options.items():
+        if value is None:
+            continue
+        if key in settings and settings[key] != value:
+            flag = "--" + key.replace("_", "-")
+            raise UmatError(f"{flag} {value:g} and --set {key}={settings[key]!r} disagree; give one")
+        settings[key] = value
+    return settings
 
 
 @campaigns.command("list")
 @user_errors
 def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
-    """List campaigns with their state, current round, budget and last test metrics.
+    """List campaigns with their state, current round, budget, last test metrics and why one stopped.
 
     Example: umat-al campaign list --json
     """
@@ -113,7 +137,8 @@ def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonO
     if not infos:
         _say("no campaigns yet; create one with `umat-al campaign create NAME`")
         return
-    rows = [[i.name, i.strategy, "—" if i.round is None else str(i.round), _num(i.budget), i.state,
+    rows = [[i.name, i.strategy, "—" if i.round is None else str(i.round), _num(i.budget),
+             "stopped" if i.stopped else i.state,
              f"{i.labeled}/{i.pool}", _num((i.last_metrics or {}).get("l_brdf")),
              _num((i.last_metrics or {}).get("angular_deg"))] for i in infos]
     table = Table("campaign", "strategy", "round", "budget %", "state", "labelled", "L_BRDF", "angular °",
@@ -121,6 +146,14 @@ def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonO
     for row in rows:
         table.add_row(*row)
     _print_whole(table)
+    for i in infos:
+        if i.stopped:
+            _say(f"{i.name}: {_stopped(i.stopped)}")
+
+
+def _stopped(stop: dict) -> str:
+    """Where and why a campaign's stopping rule stopped it, in one line."""
+    return f"stopped by its rule at round {stop['round']} ({_num(stop['budget'])}%): {stop['why']}"
 
 
 @rounds.command("run")
@@ -146,7 +179,10 @@ def round_run(campaign: CampaignOption = None, db: DbOption = None, store: Store
         console.print_json(json.dumps(result.as_dict()))
         return
     where = f"campaign {result.campaign}: round {result.round} {result.state}"
-    if result.finished:
+    if result.stopped:
+        _say(f"{where}; {_stopped(result.stopped)}; nothing more to do (`umat-al report --campaign "
+             f"{result.campaign}`; to measure on, start another campaign)")
+    elif result.finished:
         _say(f"{where}; the campaign is finished (`umat-al report --campaign {result.campaign}`)")
     elif result.waiting_for:
         shown = ", ".join(result.waiting_for[:12]) + (" …" if len(result.waiting_for) > 12 else "")
@@ -183,6 +219,7 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     _say(f"campaign {st['campaign']}: round {st['round']} {st['state']}"
                   f"{' (finished)' if st['campaign_done'] else ''}; labelled {st['labeled']}/{st['pool']}; "
                   f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
+    _say(_stopped(st["stopped"]) if st["stopped"] else f"stopping rule: {st['stop_rule']}")
     if st["lease"]["holder"]:
         _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
                       f"(expires {st['lease']['expires']})")
