@@ -18,12 +18,13 @@ from umat_al.errors import UmatError
 #: Settings a campaign may override (Campaign.settings), with their defaults.  A round's training
 #: budget: `epochs` passes over the materials it fits on (0: exactly `Campaign.steps` steps), at
 #: least `min_steps` and at most `Campaign.steps`; `val_fraction` of the measured pool materials
-#: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model.
+#: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model and to
+#: calibrate σ_BRDF (`val_min` 4: umat_al.calibration.MIN_MATERIALS, so that a 10% round calibrates too).
 #: When to stop measuring (pipelines.stopping, where 2% is justified): the test L_BRDF improved by
 #: less than `min_improvement` over the last two rounds, or every unmeasured scan's expected
 #: L_BRDF is below `target_lbrdf` (0: either rule off); `stopping` false: never judged.
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
-                            "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 2,
+                            "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
                             "train": {}}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):

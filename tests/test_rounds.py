@@ -31,7 +31,7 @@ runner = CliRunner()
 pytestmark = pytest.mark.both_backends
 #: Small and fast: tiny model, 4 MC samples, 32 px patches, L1-only training (the GAN is
 #: trained by the whole-campaign test only).
-FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 5,
+FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 5, "val_min": 2,
         "train": {"batch": 2, "patch": 32, "ckpt_every": 10, "log_every": 5, "baseline": True}}
 GAN = {"train": {"batch": 2, "patch": 32, "ckpt_every": 10, "log_every": 5, "cutmix_warmup": 10}}
 TEST_FAMILIES = ("crepe", "jersey", "leather", "satin")
