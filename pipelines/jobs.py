@@ -403,7 +403,8 @@ def pick(step: Step, *, budget: float) -> str:
             raise UmatError(f"round {rnd.index} already has selections but is still 'selecting'")
         p = pool(s, camp)
         table, best = _candidates(s, rnd, p)
-    picks = get_strategy(rnd.strategy, seed=camp.seed + rnd.index).select(table, _k(p, budget))
+    picks = get_strategy(rnd.strategy, seed=camp.seed + rnd.index,
+                         params=step.setting(camp, "strategy_params")).select(table, _k(p, budget))
     _thumbnails(step, camp, rnd, picks, {code: sc.map_sha256 for code, sc in best.items()})
     return _commit_picks(step, rnd, picks, t0, f"{rnd.strategy}, to reach {budget:g}%")
 

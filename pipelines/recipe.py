@@ -20,12 +20,15 @@ from umat_al.errors import UmatError
 #: least `min_steps` and at most `Campaign.steps`; `val_fraction` of the measured pool materials
 #: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model and to
 #: calibrate σ_BRDF (`val_min` 4: umat_al.calibration.MIN_MATERIALS, so that a 10% round calibrates too).
+#: `strategy_params`: the campaign strategy's parameters (umat_al.strategies.get_strategy; e.g.
+#: {"penalty": 0.5} for sigma_brdf_diverse).
 #: When to stop measuring (pipelines.stopping, where 2% is justified): the test L_BRDF improved by
 #: less than `min_improvement` over the last two rounds, or every unmeasured scan's expected
 #: L_BRDF is below `target_lbrdf` (0: either rule off); `stopping` false: never judged.
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
                             "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
+                            "strategy_params": {},
                             "train": {}}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
@@ -130,6 +133,9 @@ def check_settings(settings: dict[str, Any]) -> None:
                 or value < low or (high is not None and value > high):
             span = f"{low}..{high}" if high is not None else f">= {low}"
             raise UmatError(f"setting {key}={value!r}: {what}, expected a number {span}")
+    if not isinstance(merged["strategy_params"], dict):
+        raise UmatError(f"setting strategy_params={merged['strategy_params']!r}: the strategy's parameters, expected "
+                        f"a JSON object such as {{\"penalty\": 0.5}}")
     if not isinstance(merged["stopping"], bool):
         raise UmatError(f"setting stopping={merged['stopping']!r}: whether the campaign stops by its rule, "
                         f"expected true or false")

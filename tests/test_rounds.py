@@ -464,7 +464,9 @@ def test_set_parses_settings_and_refuses_unknown_ones():
 @pytest.mark.parametrize("settings, message", [({"epochs": -1}, "epochs=-1"), ({"val_fraction": 0.9}, "0..0.5"),
                                                ({"min_steps": 0}, "min_steps=0"),
                                                ({"train": {"schedule": "sometimes"}}, "schedule"),
-                                               ({"train": {"nonsense": 1}}, "nonsense")])
+                                               ({"train": {"nonsense": 1}}, "nonsense"),
+                                               ({"strategy_params": {"penalty": 1}}, "takes no parameter 'penalty'"),
+                                               ({"strategy_params": [1]}, "expected a JSON object")])
 def test_settings_that_cannot_work_are_refused_at_create(tmp_path, settings, message):
     cat = init_catalog(str(tmp_path / "c.db"), tmp_path / "c.store")
     with pytest.raises(UmatError, match=message):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from umat_al.errors import UmatError, UnknownStrategy
-from umat_al.strategies import (STRATEGIES, Candidate, get_strategy, ordinal, stratified_random)
+from umat_al.strategies import (STRATEGIES, Candidate, get_strategy, ordinal, strategy_parameters,
+                                stratified_random)
 
 
 def cand(code, family="satin", brdf=-3.0, normals=0.1, rough=0.1, spec=0.1):
@@ -117,6 +118,31 @@ def test_diverse_keeps_picking_a_family_that_stands_far_above():
     picks = get_strategy("sigma_brdf_diverse").select(table, 2)
     assert [p.family for p in picks] == ["satin", "satin"]
     assert "2nd satin" in picks[1].reason
+
+
+def test_a_strategy_takes_its_parameters_from_a_campaign_and_refuses_others():
+    table = ([cand(f"S{i}", "satin", brdf=-1.0 - 0.01 * i) for i in range(6)]
+             + [cand(f"J{i}", "jersey", brdf=-1.1 - 0.01 * i) for i in range(3)])
+    gentle = get_strategy("sigma_brdf_diverse", params={"penalty": 0.0}).select(table, 3)
+    assert [p.family for p in gentle] == ["satin"] * 3  # no penalty: plain σ_BRDF order
+    assert strategy_parameters("sigma_brdf_diverse") == ("penalty",) and strategy_parameters("random") == ()
+    with pytest.raises(UmatError, match="takes no parameter 'penalty'; it takes: none"):
+        get_strategy("sigma_brdf", params={"penalty": 1.0})
+    with pytest.raises(UmatError, match="bad parameters"):
+        get_strategy("sigma_brdf_diverse", params={"penalty": "much"})
+
+
+def test_diverse_keeps_nothing_between_calls():
+    """Its reasons come with its scores, not from the last table it scored."""
+    a = [cand("S0", "satin", brdf=-1.0), cand("S1", "satin", brdf=-1.01), cand("J0", "jersey", brdf=-1.5)]
+    b = [cand("X0", "rib", brdf=-2.0)]
+    strategy = get_strategy("sigma_brdf_diverse")
+    first = strategy.rank(a)
+    assert [p.code for p in first] == ["S0", "S1", "J0"] and "2nd satin" in first[1].reason
+    scores, notes = strategy.scored(a)
+    strategy.compute_score(b)  # another table in between
+    assert strategy.explain(a[1], scores[1], 2, 3, notes[1]) == first[1].reason
+    assert strategy.rank(a) == first
 
 
 def test_diverse_handles_nan():

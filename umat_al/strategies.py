@@ -14,11 +14,12 @@ Pure: numpy only, no catalog, no torch.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -66,7 +67,10 @@ def _column(table: Sequence[Candidate], name: str) -> np.ndarray:
 
 
 class Strategy:
-    """Scores in, ordering out.  Subclasses set `name`, `label` and override `compute_score`."""
+    """Scores in, ordering out.  Subclasses set `name`, `label` and override `compute_score` (or
+    `scored`, where the reasons need more than the score); their keyword-only constructor
+    arguments besides `seed` are the parameters a campaign may set (`strategy_params`).
+    Nothing is kept between calls: the same table gives the same ranking."""
 
     name: ClassVar[str]
     #: How the score is named in reasons ("σ_BRDF", "random draw").
@@ -82,7 +86,11 @@ class Strategy:
         assert self.column is not None, f"{type(self).__name__} must override compute_score"
         return _column(table, self.column)
 
-    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
+    def scored(self, table: Sequence[Candidate]) -> tuple[np.ndarray, list[Any]]:
+        """(scores, notes): `compute_score` and, per candidate, what `explain` needs besides it."""
+        return self.compute_score(table), [None] * len(table)
+
+    def explain(self, candidate: Candidate, score: float, place: int, n: int, note: Any = None) -> str:
         """The one-line reason for a finite-scored candidate ranked `place` of `n`."""
         return f"{self.label} {_num(score)}, {ordinal(place)} highest of {n} unmeasured"
 
@@ -94,7 +102,8 @@ class Strategy:
             raise UmatError(f"strategy {self.name}: candidate codes must be unique; repeated: {dupes}")
         if not table:
             return []
-        scores = np.asarray(self.compute_score(table), dtype=np.float64)
+        scores, notes = self.scored(table)
+        scores = np.asarray(scores, dtype=np.float64)
         if scores.shape != (len(table),):
             raise UmatError(f"strategy {self.name}: compute_score gave shape {scores.shape} "
                             f"for {len(table)} candidates")
@@ -107,7 +116,7 @@ class Strategy:
         for place, i in enumerate(order, start=1):
             c, s = table[i], float(scores[i])
             if finite[i]:
-                reason = self.explain(c, s, place, n)
+                reason = self.explain(c, s, place, n, notes[i])
                 ties = int((scores[finite] == s).sum()) - 1
                 if ties:
                     reason += f" (tied with {ties} other{'s' if ties > 1 else ''}; ties go by code)"
@@ -162,7 +171,7 @@ class Random(Strategy):
         by_code = dict(zip(codes, draws))
         return np.array([by_code[c.code] for c in table])
 
-    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
+    def explain(self, candidate: Candidate, score: float, place: int, n: int, note: Any = None) -> str:
         return f"random draw (seed {self.seed}), {ordinal(place)} of {n} unmeasured"
 
 
@@ -183,15 +192,18 @@ class SigmaBrdfDiverse(Strategy):
         if not penalty >= 0:
             raise UmatError(f"sigma_brdf_diverse: penalty {penalty} must be >= 0")
         self.penalty = penalty
-        self._explained: dict[str, tuple[float, int]] = {}
 
     def compute_score(self, table: Sequence[Candidate]) -> np.ndarray:
+        return self.scored(table)[0]
+
+    def scored(self, table: Sequence[Candidate]) -> tuple[np.ndarray, list[Any]]:
+        """Scores, and per candidate (its σ_BRDF, how many of its family rank above it)."""
         sigma = _column(table, "sigma_brdf")
         finite = np.isfinite(sigma)
         spread = float(sigma[finite].std()) if finite.sum() > 1 else 0.0
         spread = spread if spread > 0 else 1.0
         score = np.full(len(table), np.nan)
-        self._explained = {}
+        notes: list[Any] = [None] * len(table)
         by_family: dict[str, list[int]] = {}
         for i, c in enumerate(table):
             if finite[i]:
@@ -200,11 +212,11 @@ class SigmaBrdfDiverse(Strategy):
             members.sort(key=lambda i: (-sigma[i], table[i].code))
             for m, i in enumerate(members):
                 score[i] = sigma[i] - self.penalty * spread * m
-                self._explained[table[i].code] = (float(sigma[i]), m)
-        return score
+                notes[i] = (float(sigma[i]), m)
+        return score, notes
 
-    def explain(self, candidate: Candidate, score: float, place: int, n: int) -> str:
-        sigma, m = self._explained[candidate.code]
+    def explain(self, candidate: Candidate, score: float, place: int, n: int, note: Any = None) -> str:
+        sigma, m = note
         head = f"\u03c3_BRDF {_num(sigma)}, {ordinal(place)} of {n} unmeasured after family spreading"
         if m == 0:
             return f"{head}; most uncertain {candidate.family}"
@@ -218,12 +230,27 @@ STRATEGIES: dict[str, type[Strategy]] = {
 PAPER_STRATEGIES = (SigmaBrdf.name, Random.name, SigmaNormals.name, SigmaRough.name, SigmaSpec.name)
 
 
-def get_strategy(name: str, *, seed: int = 0) -> Strategy:
-    """The strategy registered as `name`; UnknownStrategy (listing the known ones) otherwise."""
+def strategy_parameters(name: str) -> tuple[str, ...]:
+    """The parameters strategy `name` takes (its constructor's keyword arguments besides seed)."""
     cls = STRATEGIES.get(name)
     if cls is None:
         raise UnknownStrategy(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
-    return cls(seed=seed)
+    return tuple(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "seed"))
+
+
+def get_strategy(name: str, *, seed: int = 0, params: Mapping[str, Any] | None = None) -> Strategy:
+    """The strategy registered as `name`, built with `params` (a campaign's `strategy_params`,
+    e.g. {"penalty": 0.5} for sigma_brdf_diverse); UnknownStrategy (listing the known ones), or
+    UmatError naming a parameter the strategy does not take."""
+    known = strategy_parameters(name)
+    unknown = sorted(set(params or {}) - set(known))
+    if unknown:
+        raise UmatError(f"strategy {name} takes no parameter {', '.join(map(repr, unknown))}; "
+                        f"it takes: {', '.join(known) or 'none'}")
+    try:
+        return STRATEGIES[name](seed=seed, **dict(params or {}))
+    except (TypeError, ValueError) as e:
+        raise UmatError(f"strategy {name}: bad parameters {dict(params or {})} ({e})") from None
 
 
 def stratified_random(table: Sequence[Candidate], k: int, *, seed: int,
