@@ -44,10 +44,33 @@ def pytest_generate_tests(metafunc):
 
 @pytest.fixture(autouse=True, scope="session")
 def one_torch_thread():
-    """Also for a torch already imported before OMP_NUM_THREADS was set."""
+    """One intra-op thread, also for a torch imported before OMP_NUM_THREADS was set: on a shared
+    2-core machine (and under xdist) more threads only spin."""
     import torch
 
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def synth_library(tmp_path_factory):
+    """make(n, size, seed) -> the folder of a synthetic library (umat_al.synth.write_library),
+    written once per session (per xdist worker) for each (n, size, seed)."""
+    from umat_al.synth import write_library
+
+    def make(n: int = 28, size: int = 64, seed: int = 5) -> Path:
+        out = tmp_path_factory.getbasetemp() / f"synth-{n}-{size}-{seed}"
+        if not (out / "manifest.csv").is_file():
+            write_library(out, n=n, size=size, seed=seed)
+        return out
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def library(synth_library) -> Path:
+    """The 28-material (2 per family) 64² library the round tests share; a module may override
+    it with another `synth_library(...)`."""
+    return synth_library()
 
 
 @pytest.fixture(scope="session")

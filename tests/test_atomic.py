@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_rounds import cli, library, make_lab, one_torch_thread  # noqa: F401 (fixtures)
+from test_rounds import cli, make_lab
 from umat_al import checkpoint, io
 from umat_al.errors import UnwritableImage
 
@@ -176,7 +176,7 @@ def test_a_synthetic_library_follows_the_umask(tmp_path, umask):
 
 
 @pytest.mark.slow
-def test_every_file_a_round_writes_follows_the_umask(tmp_path, library, umask):  # noqa: F811
+def test_every_file_a_round_writes_follows_the_umask(tmp_path, library, umask):
     """A cold start, the lab's measurements, round 1 (train, score, pick, report), then a
     prediction with its model: every file and folder in the runs folder, the prediction's and
     the store's (read-only: 0444 & ~umask) have the umask's permissions."""

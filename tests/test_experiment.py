@@ -30,6 +30,8 @@ from pipelines.seed_stats import bootstrap_mean, match_share, over_seeds, paired
 from pipelines.workspace import round_dir, runs_dir
 from umat_al.cli import app
 
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
+
 runner = CliRunner()
 #: A 12-material round has no family to spare for a validation carve-out: val_fraction 0.
 FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 6, "thumb_side": 64, "map_side": 64, "val_fraction": 0,
@@ -74,6 +76,7 @@ def _report(cat) -> dict:
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory):
+    """conftest's library in a folder named `lib`: the experiment is named after its folder."""
     from umat_al.synth import write_library
 
     library = tmp_path_factory.mktemp("library") / "lib"

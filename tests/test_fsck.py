@@ -19,7 +19,7 @@ from catalog.models import (Campaign, Checkpoint, Material, Measurement, Round, 
                             get_family)
 from catalog.store import Store
 from pipelines.workspace import model_weights
-from test_rounds import TEST_FAMILIES, cli, library, make_lab, manifest_rows, one_torch_thread  # noqa: F401
+from test_rounds import TEST_FAMILIES, cli, make_lab, manifest_rows
 
 
 def _populate(catalog, runs: Path) -> dict[str, str]:
@@ -173,7 +173,7 @@ def test_temp_files_no_writer_claims_are_left_until_old(tmp_path, monkeypatch):
 # --- the CLI on a catalog that has trained a round -----------------------------------------------
 
 @pytest.mark.slow
-def test_fsck_passes_after_a_real_round_and_reports_a_deleted_checkpoint(tmp_path, library):  # noqa: F811
+def test_fsck_passes_after_a_real_round_and_reports_a_deleted_checkpoint(tmp_path, library):
     rows = manifest_rows(library)
     test = {next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES}
     cat = make_lab(tmp_path, library, budgets=(100,), steps=2, measured_pool=tuple(sorted(set(rows) - test)))

@@ -20,11 +20,9 @@ pytestmark = pytest.mark.both_backends
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory):
-    from umat_al.synth import write_library
-
-    out = tmp_path_factory.mktemp("lib")
-    return write_library(out, n=28, size=64, seed=3)
+def library(synth_library):
+    """This module's library: its manifest's path."""
+    return synth_library(28, 64, 3) / "manifest.csv"
 
 
 def cli(*args, db):

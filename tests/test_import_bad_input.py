@@ -27,10 +27,9 @@ pytestmark = pytest.mark.both_backends
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory):
-    from umat_al.synth import write_library
-
-    return write_library(tmp_path_factory.mktemp("lib"), n=14, size=64, seed=5)
+def library(synth_library):
+    """This module's library: its manifest's path."""
+    return synth_library(14, 64, 5) / "manifest.csv"
 
 
 @pytest.fixture

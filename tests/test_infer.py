@@ -172,6 +172,7 @@ def test_one_tile_with_a_pixel_subset_is_mc_predict(model, scans):
     assert np.allclose(pred.sigma["roughness"][0], mc.sigma_maps["roughness"].numpy(), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_big_scan_ranking_by_pixel_subset_matches_every_pixel(model, scans):
     """Spearman of σ_BRDF (subset vs every pixel) over scans tiled 2×2: the order is what scoring uses."""
     from scipy.stats import spearmanr

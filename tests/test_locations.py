@@ -30,10 +30,9 @@ def no_folder_variables(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory) -> Path:
-    from umat_al.synth import write_library
-
-    return write_library(tmp_path_factory.mktemp("lib"), n=14, size=32, seed=7)
+def library(synth_library) -> Path:
+    """This module's library: its manifest's path."""
+    return synth_library(14, 32, 7) / "manifest.csv"
 
 
 def cli(*args: str):

@@ -11,6 +11,8 @@ from typer.testing import CliRunner
 from umat_al.cli import app
 from umat_al.metrics import TABLE2_KEYS
 
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
+
 runner = CliRunner()
 TRAIN = ["--preset", "tiny", "--steps", "4", "--batch", "2", "--patch", "32", "--holdout", "0.5",
          "--val-every", "4", "--ckpt-every", "2"]
@@ -21,10 +23,8 @@ def cli(*args: str):
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory) -> Path:
-    from umat_al.synth import write_library
-
-    return write_library(tmp_path_factory.mktemp("lib") / "lib", n=28, size=64, seed=0).parent
+def library(synth_library) -> Path:
+    return synth_library(28, 64, 0)
 
 
 @pytest.fixture(scope="module")

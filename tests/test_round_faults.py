@@ -19,14 +19,13 @@ import pytest
 from sqlalchemy import func, select
 
 from catalog.models import Campaign, Checkpoint, Event, Round, Score, Selection
-from test_rounds import (cli, clone, counts, library, make_lab, one_torch_thread, round_folder,  # noqa: F401
-                         umat_al)
+from test_rounds import cli, clone, counts, make_lab, round_folder, umat_al
 
-pytestmark = pytest.mark.both_backends
+pytestmark = [pytest.mark.both_backends, pytest.mark.slow]
 
 
 @pytest.fixture(scope="module")
-def prepared(tmp_path_factory, library, backend):  # noqa: F811
+def prepared(tmp_path_factory, library, backend):
     """A folder holding lab.db (or lab.url)/.store/.runs: round 0 (cold start, 50%) done collecting labels."""
     folder = tmp_path_factory.mktemp("prepared")
     cat = make_lab(folder, library, backend, budgets=(50, 100), steps=10,

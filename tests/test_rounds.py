@@ -1,8 +1,9 @@
 """Rounds end to end on a 64² synthetic library: cold start, training, scoring, selecting, done.
 
-The helpers at the top (`library`, `make_lab`, `cli`, `counts`, …) are shared with
-test_round_faults.py and test_worklist_cli.py, which import them from here.  Every test that
-takes `backend` runs on SQLite and on PostgreSQL (conftest.py).
+The helpers at the top (`make_lab`, `cli`, `counts`, …) are shared with the other round tests
+(test_round_faults.py, test_worklist_cli.py, test_stopping.py, …), which import them from here;
+the `library` they share is conftest.py's.  Every test that takes `backend` runs on SQLite and
+on PostgreSQL (conftest.py).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from umat_al.cli import app
 from umat_al.errors import UmatError
 
 runner = CliRunner()
-pytestmark = pytest.mark.both_backends
+pytestmark = [pytest.mark.both_backends, pytest.mark.slow]
 #: Small and fast: tiny model, 4 MC samples, 32 px patches, L1-only training (the GAN is
 #: trained by the whole-campaign test only).
 FAST = {"samples": 4, "tile": 64, "overlap": 8, "score_batch": 5, "val_min": 2,
@@ -38,28 +39,6 @@ TEST_FAMILIES = ("crepe", "jersey", "leather", "satin")
 
 
 # --- shared helpers ------------------------------------------------------------------------------
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: on a shared 2-core machine (and under xdist) more threads only spin."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="session")
-def library(tmp_path_factory) -> Path:
-    """A 28-material (2 per family) 64² synthetic library, made once per session (per worker)."""
-    from umat_al.synth import write_library
-
-    out = tmp_path_factory.getbasetemp() / "synth-28-64"
-    if not (out / "manifest.csv").is_file():
-        write_library(out, n=28, size=64, seed=5)
-    return out
-
 
 def manifest_rows(library: Path) -> dict[str, dict]:
     with open(library / "manifest.csv", newline="") as fh:

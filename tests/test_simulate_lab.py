@@ -5,13 +5,17 @@ from __future__ import annotations
 import csv
 import shutil
 
+import pytest
+
 from sqlalchemy import select
 
 from catalog.models import Material, Measurement
-from test_rounds import cli, library, make_lab, manifest_rows, one_torch_thread, selections  # noqa: F401
+from test_rounds import cli, make_lab, manifest_rows, selections
+
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 
 
-def test_rows_sharing_a_maps_file_bring_only_the_requested_one(tmp_path, library):  # noqa: F811
+def test_rows_sharing_a_maps_file_bring_only_the_requested_one(tmp_path, library):
     cat = make_lab(tmp_path, library)
     assert cli(cat, "round", "run").exit_code == 0  # the cold start requests 6
     requested = {code for _, code, _, status in selections(cat) if status == "requested"}

@@ -20,12 +20,11 @@ from pipelines.campaigns import create_campaign
 from pipelines.recipe import DEFAULTS
 from pipelines.stopping import (Evaluated, decide, improvement_rule, judge, relative_improvement, stop_index,
                                 target_rule, would_stop)
-from test_rounds import (cli, clone, counts, library, make_lab, one_torch_thread, round_folder,  # noqa: F401
-                         round_states, selections)
+from test_rounds import cli, clone, counts, make_lab, round_folder, round_states, selections
 from umat_al.calibration import Calibration
 from umat_al.errors import UmatError
 
-pytestmark = pytest.mark.both_backends
+pytestmark = [pytest.mark.both_backends, pytest.mark.slow]
 
 
 def curve(*values: float, budgets=(10, 20, 40, 60, 80, 100)) -> list[Evaluated]:
@@ -154,7 +153,7 @@ def test_the_thresholds_are_campaign_settings_and_create_says_the_rule(catalog):
 # --- a campaign that stops by its target -----------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def stopped(tmp_path_factory, library, backend) -> Path:  # noqa: F811
+def stopped(tmp_path_factory, library, backend) -> Path:
     """A lab whose round 1, calibrated on 4 validation materials, stopped by its target: every
     unmeasured scan's expected L_BRDF is below 1000."""
     folder = tmp_path_factory.mktemp("stopped")
@@ -232,7 +231,7 @@ def test_a_run_killed_between_the_stop_and_its_report_writes_the_report_and_noth
 # --- a campaign that stops by its improvement rule ----------------------------------------------------
 
 @pytest.fixture(scope="module")
-def improvement(tmp_path_factory, library, backend) -> Path:  # noqa: F811
+def improvement(tmp_path_factory, library, backend) -> Path:
     """A lab of budgets 25/50/75/100 that asks for a 100% improvement over two rounds (so round 3,
     the first with two before it, must stop) and for a target it cannot judge (no calibration)."""
     folder = tmp_path_factory.mktemp("improvement")

@@ -22,6 +22,7 @@ from umat_al.data import PairDataset, holdout_split, pairs_from_paths, read_libr
 from umat_al.errors import BadCheckpoint, BadManifest, RunConflict, UmatError
 from umat_al.train import TrainConfig, train
 
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 FAST = dict(preset="tiny", batch=2, patch=32, log_every=2, ckpt_every=4, val_every=100)
 
 

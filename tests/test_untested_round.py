@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from sqlalchemy import update
 
 from catalog.models import Material
-from test_rounds import TEST_FAMILIES, cli, library, make_lab, manifest_rows, one_torch_thread  # noqa: F401
+from test_rounds import TEST_FAMILIES, cli, make_lab, manifest_rows
+
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 
 
-def test_a_round_without_test_materials_warns_and_its_report_says_so(tmp_path, library):  # noqa: F811
+def test_a_round_without_test_materials_warns_and_its_report_says_so(tmp_path, library):
     rows = manifest_rows(library)
     test = {next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES}
     cat = make_lab(tmp_path, library, budgets=(100,), steps=2, measured_pool=tuple(sorted(set(rows) - test)))

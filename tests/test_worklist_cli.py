@@ -12,12 +12,13 @@ from sqlalchemy import func, select
 
 from catalog.models import Material, Measurement, Selection
 from pipelines.campaigns import create_campaign
-from test_rounds import (cli, counts, library, make_lab, manifest_rows, one_torch_thread,  # noqa: F401
-                         selections)
+from test_rounds import cli, counts, make_lab, manifest_rows, selections
+
+pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 
 
 @pytest.fixture
-def lab(tmp_path, library):  # noqa: F811
+def lab(tmp_path, library):
     cat = make_lab(tmp_path, library)
     r = cli(cat, "round", "run")
     assert r.exit_code == 0, r.output
@@ -82,7 +83,7 @@ def test_skip_marks_a_request_and_keeps_the_reason(lab):
 
 @pytest.mark.parametrize("code, message", [("nope-9999", "no material with code"),
                                            (None, "never requested")])
-def test_skip_refuses_what_is_not_on_the_worklist(lab, library, code, message):  # noqa: F811
+def test_skip_refuses_what_is_not_on_the_worklist(lab, library, code, message):
     if code is None:
         asked = {c for _, c, _, _ in selections(lab)}
         code = next(c for c in sorted(manifest_rows(library)) if c not in asked)
@@ -92,7 +93,7 @@ def test_skip_refuses_what_is_not_on_the_worklist(lab, library, code, message): 
     assert counts(lab) == before
 
 
-def test_simulate_lab_imports_exactly_the_requested(lab, library):  # noqa: F811
+def test_simulate_lab_imports_exactly_the_requested(lab, library):
     skipped = worklist(lab)[0]["code"]
     assert cli(lab, "skip", skipped, "--reason", "lost").exit_code == 0
     wanted = {i["code"] for i in worklist(lab)}
@@ -109,7 +110,7 @@ def test_simulate_lab_imports_exactly_the_requested(lab, library):  # noqa: F811
     assert "nothing requested" in cli(lab, "simulate-lab", "--library", str(library)).output
 
 
-def test_simulate_lab_refuses_a_library_without_the_requested_maps(lab, library, tmp_path):  # noqa: F811
+def test_simulate_lab_refuses_a_library_without_the_requested_maps(lab, library, tmp_path):
     rows = manifest_rows(library)
     missing = worklist(lab)[0]["code"]
     partial = tmp_path / "partial"
