@@ -14,7 +14,9 @@ evaluated on the test split beside the trivial predictor; `--set` changes campai
 and the results of other settings go to their own folder.  Each run's metrics are written to
 OUT/LIBNAME[-SETTINGS]/F-seedS.json as soon as it ends and its model stays beside it in F-seedS/,
 so a killed bench carries on where it stopped when run again.  Prints, per share, mean ± sd over the
-seeds of the test L_BRDF and angular error, and the ratio of the 100% values to the 10% ones.
+seeds of the test L_BRDF, angular error, Pearson(σ_BRDF, L_BRDF) and the coverage of the 80%
+interval of σ_BRDF's calibration (fitted on the run's validation carve-out, checked on the test
+split), and the ratio of the 100% values to the 10% ones.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import torch
 
 from catalog.models import Campaign
 from catalog.splits import split_key
-from pipelines.evaluation import pool_means, test_metrics
+from pipelines.evaluation import calibrate, pool_means, test_metrics
 from pipelines.recipe import parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
@@ -62,29 +64,59 @@ def subset(pool, share: float, seed: int):
     return [p for p in pool if p.code in chosen]
 
 
+def calibration_row(camp: Campaign, model, val, per_material: list[dict], seed: int) -> dict:
+    """How σ_BRDF reads as an expected error for this model: the calibration fitted on its
+    validation carve-out (pipelines.evaluation.calibrate), checked on the test split."""
+    cal = calibrate(model, [(p.code, p.family, p.scan, p.maps) for p in val], per_material,
+                    samples=setting(camp, "samples"), tile=setting(camp, "tile"), overlap=setting(camp, "overlap"),
+                    seed=seed, pixels=setting(camp, "score_pixels"))
+    test = cal["test"] or {}
+    return {"calibration_slope": (cal["fit"] or {}).get("b"), "coverage": test.get("coverage"),
+            "calibration_error": test.get("calibration_error"), "calibration_why_not": cal["why_not"]}
+
+
 def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
-    """Train and evaluate one (share, seed); reuse its result file when it exists."""
+    """Train and evaluate one (share, seed); reuse its result file when it exists (adding the
+    calibration's coverage to one written before the bench measured it)."""
     result = out / f"{share:g}-seed{seed}.json"
-    if result.is_file():
-        return json.loads(result.read_text())
     camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
                     settings={"samples": args.samples, **args.settings})
     measured = subset(pool, share, seed)
+    if result.is_file():
+        row = json.loads(result.read_text())
+        if "coverage" not in row and (out / f"{share:g}-seed{seed}").is_dir():
+            val = [p for p in measured if p.code in set(row.get("validation") or _held_out(out, share, seed))]
+            model = checkpoint.load_generator(out / f"{share:g}-seed{seed}")
+            pairs = [(p.code, p.family, p.scan, p.maps) for p in test]
+            per = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
+                               overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
+                               trivial=pool_means([p.maps for p in measured]))["per_material"]
+            row.update(calibration_row(camp, model, val, per, seed))
+            checkpoint.write_json_atomic(result, row)
+        return row
     fit, val, config = round_training(camp, measured)
     t0 = time.perf_counter()
     trained = train(fit, out / f"{share:g}-seed{seed}", config, val_pairs=val, resume=True, progress=False)
     train_s = time.perf_counter() - t0
     model = checkpoint.load_generator(trained.run_dir)
     pairs = [(p.code, p.family, p.scan, p.maps) for p in test]
-    metrics = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
-                           overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
-                           trivial=pool_means([p.maps for p in measured]))["test"]
+    evaluated = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
+                             overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
+                             trivial=pool_means([p.maps for p in measured]))
+    metrics = evaluated["test"]
     row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
+           "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(),
-           **{k: metrics.get(k) for k in REPORTED}}
+           **{k: metrics.get(k) for k in REPORTED},
+           **calibration_row(camp, model, val, evaluated["per_material"], seed)}
     checkpoint.write_json_atomic(result, row)
     return row
+
+
+def _held_out(out: Path, share: float, seed: int) -> list[str]:
+    """The validation codes a run recorded (umat_al.checkpoint.HELDOUT)."""
+    return json.loads((out / f"{share:g}-seed{seed}" / checkpoint.HELDOUT).read_text())["held_out"]
 
 
 def summary(rows: list[dict]) -> list[str]:
@@ -96,7 +128,7 @@ def summary(rows: list[dict]) -> list[str]:
     for share in sorted(by_share):
         group = by_share[share]
         cells = []
-        for key in ("l_brdf", "angular_deg", "skill_l_brdf", "skill_angular_deg", "pearson_sigma_lbrdf"):
+        for key in ("l_brdf", "angular_deg", "skill_l_brdf", "skill_angular_deg", "pearson_sigma_lbrdf", "coverage"):
             vals = [r[key] for r in group if r.get(key) is not None]
             if not vals:
                 cells.append(f"{key} —")
