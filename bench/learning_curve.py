@@ -34,6 +34,7 @@ import torch
 from catalog.models import Campaign
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
+from pipelines.report import fmt
 from pipelines.recipe import parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
@@ -175,10 +176,10 @@ def main() -> None:
         for share in shares:
             row = run_one(pool, test, share, seed, args, out)
             rows.append(row)
-            print(f"  {share:g}% seed {seed}: L_BRDF {row['l_brdf']:.4f} (trivial {row['trivial_l_brdf']:.4f}), "
-                  f"angular {row['angular_deg']:.2f}° (trivial {row['trivial_angular_deg']:.2f}°), "
-                  f"Pearson {row['pearson_sigma_lbrdf']}, {row['steps_done']} steps, {row['train_s']:.0f} s",
-                  flush=True)
+            print(f"  {share:g}% seed {seed}: L_BRDF {fmt(row['l_brdf'])} (trivial {fmt(row['trivial_l_brdf'])}), "
+                  f"angular {fmt(row['angular_deg'])}° (trivial {fmt(row['trivial_angular_deg'])}°), "
+                  f"Pearson {fmt(row['pearson_sigma_lbrdf'])}, coverage {fmt(row.get('coverage'))}, "
+                  f"{row['steps_done']} steps, {row['train_s']:.0f} s", flush=True)
     print("\n".join(summary(rows)))
 
 

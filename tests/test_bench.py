@@ -1,0 +1,44 @@
+"""The learning-curve bench runs end to end on a tiny library and carries results on."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow  # trains a model
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "learning_curve.py"
+TINY = ["--fractions", "50", "--seeds", "0", "--steps", "2", "--set", "min_steps=1", "--set", "samples=2",
+        "--set", "tile=64", "--set", "train.batch=2", "--set", "train.patch=32"]
+
+
+def bench(library: Path, out: Path) -> str:
+    done = subprocess.run([sys.executable, str(BENCH), "--library", str(library), "--out", str(out), *TINY],
+                          capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_learning_curve_trains_evaluates_and_calibrates_then_carries_on(synth_library, tmp_path):
+    sys.path.insert(0, str(BENCH.parent))
+    from learning_curve import split
+
+    from umat_al.data import read_library
+
+    library = synth_library(84, 64, 5)  # 6 per family: one test material each
+    said = bench(library, tmp_path)
+    (result,) = tmp_path.glob("*/50-seed0.json")
+    row = json.loads(result.read_text())
+    _, test = split(read_library(library))
+    assert row["n_measured"] == 35 and row["n_val"] == 4 and not set(row["validation"]) & {p.code for p in test}
+    assert 0 < row["l_brdf"] < 1 and 0 <= row["coverage"] <= 1 and row["calibration_slope"] >= 0
+    assert "50% seed 0: L_BRDF" in said and "coverage" in said
+    del row["coverage"]  # a result written before the bench measured the calibration
+    result.write_text(json.dumps(row))
+    bench(library, tmp_path)
+    again = json.loads(result.read_text())
+    assert 0 <= again["coverage"] <= 1 and again["train_s"] == row["train_s"]  # not retrained
