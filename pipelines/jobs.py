@@ -8,8 +8,9 @@
   transaction writes Round.metrics and moves the round to scoring.
 - `score`: σ of every unlabelled pool scan, committed `score_batch` scans at a time; scans
   already scored for the round are skipped.
-- `pick` / `cold_start`: the picks, their thumbnails, and one transaction with every
-  Selection row and the move to awaiting_labels.
+- `pick` / `cold_start`: the picks, their thumbnails (and, where the round has a model and
+  Mitsuba is installed, their rendered previews), and one transaction with every Selection row
+  and the move to awaiting_labels.
 
 A model that turns out missing or corrupt after training (BadCheckpoint while scoring or
 evaluating) sends the round back to training: its derived rows (scores, metrics) are dropped
@@ -37,9 +38,10 @@ from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, 
 from pipelines.campaigns import Pool, pool, target_count
 from pipelines.evaluation import finite, store_value, test_metrics, train_curve, uncertainty
 from pipelines.lease import Lease
+from pipelines.previews import render_previews
 from pipelines.recipe import round_training, setting
-from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, round_dir, thumb_path,
-                                 thumbnail)
+from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, preview_path, round_dir,
+                                 thumb_path, thumbnail)
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
 from umat_al.strategies import Candidate, Pick, get_strategy, stratified_random
 
@@ -359,16 +361,24 @@ def _candidates(s, rnd: Round, p: Pool) -> tuple[list[Candidate], dict[str, Scor
 
 
 def _thumbnails(step: Step, camp: Campaign, rnd: Round, picks: list[Pick], maps: dict[str, str | None]) -> None:
-    """thumbs/{code}.png of every pick: its scan, and its σ_BRDF map where it was scored."""
+    """thumbs/{code}.png of every pick: its scan, and its σ_BRDF map where it was scored; and
+    previews/{code}.png where the round has a model to predict with (pipelines.previews; not the cold start)."""
     folder = round_dir(step.cat, camp.name, rnd.index) / "data"
     with step.cat.session() as s:
-        scans = {m.code: m.scans[0] for m in s.scalars(select(Material).where(
-            Material.code.in_([p.code for p in picks])))}
+        rows = {m.code: (m.scans[0], m.measurements[0] if m.measurements else None) for m in s.scalars(
+            select(Material).where(Material.code.in_([p.code for p in picks])))}
+    scans = {}
     for chosen in picks:
         sha = maps.get(chosen.code)
-        thumbnail(thumb_path(step.cat, camp.name, rnd.index, chosen.code),
-                  link_scan(step.cat, scans[chosen.code], chosen.code, folder),
+        scans[chosen.code] = link_scan(step.cat, rows[chosen.code][0], chosen.code, folder)
+        thumbnail(thumb_path(step.cat, camp.name, rnd.index, chosen.code), scans[chosen.code],
                   step.cat.store.read(sha) if sha else None, side=step.setting(camp, "thumb_side"))
+    if rnd.checkpoint_id is not None:
+        render_previews([(p.code, scans[p.code], None if rows[p.code][1] is None else
+                          link_measurement(step.cat, rows[p.code][1], p.code, folder),
+                          preview_path(step.cat, camp.name, rnd.index, p.code)) for p in picks],
+                        load_model=lambda: load_model(step, rnd), tile=step.setting(camp, "tile"),
+                        overlap=step.setting(camp, "overlap"), log=step.log, who=f"round {rnd.index}")
 
 
 def _commit_picks(step: Step, rnd: Round, picks: list[Pick], t0: float, what: str) -> str:

@@ -2,17 +2,18 @@
 
 `write_round_report(cat, round_id)` gathers, from the catalog, the round's metrics on the test
 split, the campaign's earlier rounds (and the other campaigns on the same catalog, one line per
-strategy), the picks with their thumbnails, the pool's feature-space map, the training curve,
-timings and the model's identity; it writes both files atomically into
+strategy), the picks with their thumbnails and Mitsuba previews, the pool's feature-space map,
+the training curve, timings and the model's identity; it writes both files atomically into
 `runs_dir(cat)/<campaign>/round-<index>/`.  Every accuracy number stands beside the trivial
 predictor's (flat normals, the pool's mean roughness and specular) with the skill; a round whose
 model does not beat it gets a red banner at the top, and so does a round evaluated on no test
 material at all (a library too small for a test split: nothing on the page measures it).
 Pieces that are absent (a round still training, the final round that picks nothing, an older
 round evaluated before the trivial predictor and the sparsification curve were measured) are
-said so in words or shown as "—".  Where the campaign's stopping rule judged the round before it
-picked (pipelines.stopping), the report says its verdict; where it stopped the campaign, the
-summary says why.
+said so in words or shown as "—"; where Mitsuba is not installed, the picks table says once how
+to install it instead of showing previews.  Where the campaign's stopping rule judged the round
+before it picked (pipelines.stopping), the report says its verdict; where it stopped the
+campaign, the summary says why.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import COLD_START, get_campaign, next_budget, pool
 from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial, round_calibration
-from pipelines.workspace import round_dir
+from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
@@ -157,7 +158,9 @@ def _by_family(per_material: list[dict]) -> list[dict]:
     return out
 
 
-def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
+def _picks(s, rnd: Round, folder: Path) -> list[dict]:
+    """The round's selections by rank, with their scores, expected error and the images of them in
+    the round `folder` (relative paths; None where there is none)."""
     cal = round_calibration(rnd.metrics)
     scores: dict[int, Score] = {}
     q = (select(Score, Scan.material_id).join(Scan, Score.scan_id == Scan.id)
@@ -171,7 +174,6 @@ def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
     picks = []
     for sel, code, family in s.execute(q):
         sc = scores.get(sel.material_id)
-        thumb = safe_child(thumbs, f"{code}.png")
         picks.append({"rank": sel.rank, "code": code, "family": family, "score": sel.score,
                       "reason": sel.reason, "status": sel.status, "status_reason": sel.status_reason,
                       "sigma_brdf": sc.sigma_brdf if sc else None,
@@ -180,8 +182,25 @@ def _picks(s, rnd: Round, thumbs: Path) -> list[dict]:
                       "sigma_spec": sc.sigma_spec if sc else None,
                       **dict(zip(("expected_l_brdf", "expected_low", "expected_high"),
                                  expected_error(cal, sc.sigma_brdf if sc else None))),
-                      "thumbnail": f"thumbs/{code}.png" if thumb.is_file() else None})
+                      "thumbnail": _image(folder, THUMBS, code), "preview": _image(folder, PREVIEWS, code)})
     return picks
+
+
+def _image(folder: Path, kind: str, code: str) -> str | None:
+    """`kind/{code}.png` (thumbs, previews) where the round folder has it, else None."""
+    return f"{kind}/{code}.png" if safe_child(folder / kind, f"{code}.png").is_file() else None
+
+
+def _previews(rnd: Round, picks: list[dict]) -> dict | None:
+    """What the picks table says of its rendered previews: None for a round without a model (the
+    cold start: nothing to predict), else the renderer here and how to install it where it is absent."""
+    from umat_al import preview
+
+    if rnd.checkpoint_id is None:
+        return None
+    version = preview.version()
+    return {"renderer": f"Mitsuba {version} {preview.VARIANT}" if version else None, "install": preview.INSTALL,
+            "missing": sum(1 for p in picks if not p["preview"])}
 
 
 def _score_summary(s, round_id: int) -> dict | None:
@@ -250,7 +269,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
         metrics = dict(rnd.metrics or {})
         earlier = [r for r in camp.rounds if r.index < rnd.index and r.metrics]
         prev = earlier[-1] if earlier else None
-        picks = _picks(s, rnd, folder / "thumbs")
+        picks = _picks(s, rnd, folder)
         picked = {p["code"] for p in picks}
         embedding = metrics.get("embedding") or None
         if embedding:
@@ -288,6 +307,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             "cold_start": rnd.strategy == COLD_START,
             "next_budget": next_budget(camp, rnd),
             "picks": picks,
+            "previews": _previews(rnd, picks),
             "scores": _score_summary(s, rnd.id),
             "embedding": embedding,
             "calibration": metrics.get("calibration"),
@@ -342,16 +362,18 @@ def _reliability_figure(calibration: dict | None, per: list[dict]) -> str | None
     return plots.reliability(per, calibration["validation"], curve, calibration["test"]["bins"], level=cal.level)
 
 
-def _thumbs(folder: Path, picks: list[dict]) -> dict[str, str]:
-    return {p["code"]: plots.png_uri((folder / p["thumbnail"]).read_bytes())
-            for p in picks if p["thumbnail"]}
+def _images(folder: Path, picks: list[dict], key: str) -> dict[str, str]:
+    """code -> data URI of each pick's `key` image ("thumbnail", "preview") that exists."""
+    return {p["code"]: plots.png_uri((folder / p[key]).read_bytes()) for p in picks if p[key]}
 
 
 def write_round_report(cat: Catalog, round_id: int) -> Path:
     """Write report.html and report.json for the round; return the HTML's path."""
     data = round_report_data(cat, round_id)
     folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
-    html = render("round_report.html", d=data, fig=_figures(data), thumbs=_thumbs(folder, data["picks"]),
+    picks = data["picks"]
+    html = render("round_report.html", d=data, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
+                  previews=_images(folder, picks, "preview"),
                   metric_labels=plots.METRICS, trivial_names=TRIVIAL_NAMES, skill_names=SKILL_NAMES)
     folder.mkdir(parents=True, exist_ok=True)
     atomic_bytes(folder / "report.json", dump_json(data), fsync=True)

@@ -1,9 +1,11 @@
 """Where campaign artifacts live on disk, and stored files under names the readers understand.
 
     runs_dir(cat)/<campaign>/round-<index>/
-        model/            the training run directory (checkpoints, log)
-        data/             links to the stored scans and maps this round read, named by code
-        thumbs/{code}.png scan | σ_BRDF map of each pick
+        model/              the training run directory (checkpoints, log)
+        data/               links to the stored scans and maps this round read, named by code
+        thumbs/{code}.png   scan | σ_BRDF map of each pick
+        previews/{code}.png each pick rendered by Mitsuba as the round's model predicts it (| as
+                            measured, where it is measured), where Mitsuba is installed
         report.html, report.json
 
 A round's Checkpoint row points at its `model/` folder; `model_weights` says which file in it
@@ -31,6 +33,7 @@ from umat_al.errors import UmatError
 
 MODEL = "model"
 THUMBS = "thumbs"
+PREVIEWS = "previews"
 DATA = "data"
 
 
@@ -49,6 +52,11 @@ def model_dir(cat: Catalog, campaign: str, index: int) -> Path:
 
 def thumb_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
     return safe_child(round_dir(cat, campaign, index) / THUMBS, f"{code}.png")
+
+
+def preview_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
+    """`previews/{code}.png`: a folder of its own, since any suffix added to a code is another code's name."""
+    return safe_child(round_dir(cat, campaign, index) / PREVIEWS, f"{code}.png")
 
 
 def model_weights(cat: Catalog) -> list[Outside]:
