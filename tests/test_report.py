@@ -24,6 +24,7 @@ from pipelines.report import (ReportUnavailable, find_round, fmt_pct_change, fmt
 from pipelines.workspace import round_dir
 from umat_al.cli import app
 
+pytestmark = pytest.mark.slow  # renders whole reports (matplotlib) of a hand-built catalog
 FAMILIES = ("plain", "jersey", "leather")
 POOL = [f"P{i:02d}" for i in range(1, 13)]
 TEST = [f"T{i:02d}" for i in range(1, 7)]
