@@ -298,6 +298,7 @@ def test_a_round_with_too_few_validation_materials_says_it_cannot_calibrate(roun
     assert sorted(p["code"] for p in cal["validation"]) == sorted(ck.config["validation"])
     assert json.loads((Path(ck.path) / "calibration.json").read_text())["fit"] is None
     assert all(i["expected_l_brdf"] is None for i in json.loads(cli(cat, "next", "--format", "json").output))
+    assert "too few validation materials to calibrate" in " ".join(cli(cat, "next").output.split())
     assert "Not calibrated: cannot calibrate" in (round_folder(cat, 1) / "report.html").read_text()
 
 

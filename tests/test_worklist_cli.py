@@ -57,6 +57,7 @@ def test_next_as_csv_and_table(lab):
     flat = table.output.replace("\n", "").replace(" ", "")
     assert "thumbnails(scan|σ_BRDFmap):" in flat and folder.replace(" ", "") in flat  # named once, below
     assert table.output.count("round-0/thumbs") <= 1
+    assert "expected L_BRDF" not in table.output  # the cold start has no model whose σ_BRDF to read
 
 
 @pytest.mark.parametrize("args, message", [

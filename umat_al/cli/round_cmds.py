@@ -267,7 +267,8 @@ def next_(campaign: CampaignOption = None,
     calibrated = any(i.expected_l_brdf is not None for i in items)
     notes = [f"thumbnails (scan | σ_BRDF map): {Path(shared) / 'CODE.png'}" if shared else "",
              "expected L_BRDF: σ_BRDF read by its round's calibration (80% interval)" if calibrated else
-             "no expected L_BRDF: the round had too few validation materials to calibrate σ_BRDF"]
+             "no expected L_BRDF: the round had too few validation materials to calibrate σ_BRDF"
+             if any(i.sigma_brdf is not None for i in items) else ""]  # a cold start has no model to read
     table = Table("rank", _name("code", [i.code for i in items]), "family", "σ_BRDF",
                   *(["expected L_BRDF"] if calibrated else []), "why", *([] if shared else ["thumbnail"]),
                   title=f"campaign {name}: measure next", caption="\n".join(n for n in notes if n))
