@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from umat_al.calibration import MIN_MATERIALS, CannotCalibrate, Calibration, describe, fit, reliability
+from umat_al.calibration import (MAX_EXPLAINED, MIN_MATERIALS, CannotCalibrate, Calibration, describe, fit,
+                                 reliability)
 
 
 def synthetic(n, *, b=0.8, a=1.0, s=0.15, seed=0):
@@ -22,10 +23,10 @@ def test_fit_recovers_a_log_linear_relation():
 def test_the_interval_covers_its_level_on_new_materials():
     """Over many rounds of 8 validation materials each, 80% of new materials fall inside (a
     normal quantile without the t and the leverage would cover ~70%)."""
-    sigma, l_brdf = synthetic(2000, seed=2)
-    covered = [reliability(fit(*synthetic(8, seed=100 + r)), sigma, l_brdf)["coverage"] for r in range(200)]
+    sigma, l_brdf = synthetic(2000, s=0.3, seed=2)  # σ explains ~70%: the floor of the scale rarely binds
+    covered = [reliability(fit(*synthetic(8, s=0.3, seed=100 + r)), sigma, l_brdf)["coverage"] for r in range(200)]
     assert np.mean(covered) == pytest.approx(0.8, abs=0.02)
-    rel = reliability(fit(*synthetic(200, seed=1)), sigma, l_brdf)
+    rel = reliability(fit(*synthetic(4000, s=0.3, seed=1)), sigma, l_brdf)
     assert rel["calibration_error"] < 0.01 and len(rel["bins"]) == 4 and rel["n"] == 2000
 
 
@@ -60,6 +61,17 @@ def test_too_few_materials_cannot_calibrate_and_says_why():
         fit(sigma, l_brdf)
     with pytest.raises(CannotCalibrate):  # a missing σ or L does not count
         fit([-3.0, -2.9, float("nan"), -2.7, -2.6], [0.2, 0.2, 0.3, float("nan"), 0.3])
+
+
+def test_validation_materials_on_a_line_do_not_make_the_interval_vanish():
+    """The demo's 10% round: 4 validation materials on a line within 0.1% (numbers from it)."""
+    sigma = [-2.9496, -2.9345, -2.9520, -2.9564]
+    l_brdf = [0.2248, 0.2751, 0.2175, 0.2046]
+    cal = fit(sigma, l_brdf)
+    spread = float(np.std(np.log(l_brdf), ddof=1))
+    assert cal.b > 0 and cal.s == pytest.approx(np.sqrt(1 - MAX_EXPLAINED) * spread)
+    low, high = cal.interval(-2.95)
+    assert high / low > 1.15  # the raw residual scale (0.0012) gave 1.005
 
 
 def test_fewer_materials_give_wider_intervals():

@@ -13,9 +13,16 @@ so this is a power law between the spread and the error.
 - Monotone by construction: where least squares finds b < 0 (σ_BRDF ranks the validation errors
   the wrong way round), b is set to 0 and the fit is the mean log error: every scan gets the same
   expected error, and the order of σ_BRDF — the worklist's — is never reversed.
-- The expected L_BRDF is the fit's median, exp(a + b·σ_BRDF); the `level` interval is the
+- The expected L_BRDF is the fit's mean, exp(a + b·σ_BRDF + s²/2) (log-normal errors: the
+  median exp(a + b·σ_BRDF) lies below it); the `level` interval is the
   regression's prediction interval for a new material (Student t, the leverage of its σ
   included), mapped back through exp.
+- σ_BRDF is credited with at most `MAX_EXPLAINED` (90%) of the variance of the validation
+  errors (log L_BRDF): the residual scale is at least √(1 − 0.9) of their own spread.  A few
+  validation materials can lie on a line by chance: in the demo's 10% round the 4 validation
+  materials (crepe, fleece, French terry, interlock) did, within 0.1%, and the interval came
+  out ±0.5% wide while the test materials of other families scattered by ±30% about it
+  (coverage 0.0).  Where σ_BRDF explains less than 90%, the floor does nothing.
 - Fewer than `MIN_MATERIALS` validation materials: `fit` raises CannotCalibrate and says so;
   no interval is invented.
 """
@@ -37,6 +44,8 @@ from umat_al.errors import UmatError
 MIN_MATERIALS = 4
 #: The interval's nominal coverage.
 LEVEL = 0.8
+#: The largest share of the validation errors' variance σ_BRDF is credited with (module docstring).
+MAX_EXPLAINED = 0.9
 
 
 class CannotCalibrate(UmatError):
@@ -58,8 +67,8 @@ class Calibration:
     level: float = LEVEL
 
     def expected(self, sigma: Any) -> np.ndarray:
-        """The expected (median) L_BRDF of scans with σ_BRDF `sigma`."""
-        return np.exp(self.a + self.b * np.asarray(sigma, dtype=np.float64))
+        """The expected (mean) L_BRDF of scans with σ_BRDF `sigma`."""
+        return np.exp(self.a + self.b * np.asarray(sigma, dtype=np.float64) + self.s ** 2 / 2)
 
     def interval(self, sigma: Any) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) of the `level` prediction interval of L_BRDF at σ_BRDF `sigma`."""
@@ -93,8 +102,8 @@ def fit(sigma: Any, l_brdf: Any, *, level: float = LEVEL, min_materials: int = M
         b, a, dof = 0.0, float(y.mean()), n - 1
     else:
         a, dof = float(y.mean() - b * mean_x), n - 2
-    residual = y - (a + b * x)
-    s = math.sqrt(float((residual ** 2).sum()) / dof)
+    s = math.sqrt(float(((y - (a + b * x)) ** 2).sum()) / dof)
+    s = max(s, math.sqrt((1 - MAX_EXPLAINED) * float(y.var(ddof=1))))
     return Calibration(a=a, b=b, s=s, dof=dof, n=n, mean_x=mean_x, sxx=sxx, level=level)
 
 
