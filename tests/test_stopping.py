@@ -76,8 +76,8 @@ CAL = Calibration(a=math.log(0.2) + 0.5, b=0.1, s=0.2, dof=4, n=6, mean_x=-5.0, 
 def test_the_target_rule_needs_every_unmeasured_scan_below_the_target():
     below = target_rule(CAL, [-6.0, -5.5], 0.2)
     assert below.fires is True and below.numbers["n_scans"] == 2 and below.numbers["above"] == 0
-    assert below.numbers["max_expected"] == pytest.approx(0.2 * math.exp(-0.05))
-    assert "every one of the 2 unmeasured scans is below the target 0.2 (the highest: 0.19)" in below.why
+    assert below.numbers["max_expected"] == pytest.approx(0.2 * math.exp(-0.05 + CAL.s ** 2 / 2))  # log-normal mean
+    assert "every one of the 2 unmeasured scans is below the target 0.2 (the highest: 0.194)" in below.why
     one_above = target_rule(CAL, [-6.0, -5.5, -4.0], 0.2)
     assert one_above.fires is False and "1 of the 3 unmeasured scans have an expected L_BRDF at or above" \
         in one_above.why and one_above.numbers["max_sigma_brdf"] == -4.0
