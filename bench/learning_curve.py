@@ -65,59 +65,54 @@ def subset(pool, share: float, seed: int):
     return [p for p in pool if p.code in chosen]
 
 
-def calibration_row(camp: Campaign, model, val, per_material: list[dict], seed: int) -> dict:
-    """How σ_BRDF reads as an expected error for this model: the calibration fitted on its
-    validation carve-out (pipelines.evaluation.calibrate), checked on the test split."""
-    cal = calibrate(model, [(p.code, p.family, p.scan, p.maps) for p in val], per_material,
-                    samples=setting(camp, "samples"), tile=setting(camp, "tile"), overlap=setting(camp, "overlap"),
-                    seed=seed, pixels=setting(camp, "score_pixels"))
-    test = cal["test"] or {}
-    return {"calibration_slope": (cal["fit"] or {}).get("b"), "coverage": test.get("coverage"),
-            "calibration_error": test.get("calibration_error"), "calibration_why_not": cal["why_not"]}
+def measure(camp: Campaign, model, test, measured, val, seed: int) -> tuple[dict, dict]:
+    """(test summary, calibration row) of a trained model: test_metrics on the test split beside
+    the trivial predictor of the measured set, and σ_BRDF's calibration fitted on the validation
+    carve-out (pipelines.evaluation.calibrate), checked on the same test rows."""
+    how = dict(samples=setting(camp, "samples"), tile=setting(camp, "tile"), overlap=setting(camp, "overlap"),
+               seed=seed, pixels=setting(camp, "score_pixels"))
+    evaluated = test_metrics(model, [(p.code, p.family, p.scan, p.maps) for p in test], [],
+                             trivial=pool_means([p.maps for p in measured]), **how)
+    cal = calibrate(model, [(p.code, p.family, p.scan, p.maps) for p in val], evaluated["per_material"], **how)
+    checked = cal["test"] or {}
+    return evaluated["test"], {"calibration_slope": (cal["fit"] or {}).get("b"), "coverage": checked.get("coverage"),
+                               "calibration_error": checked.get("calibration_error"),
+                               "calibration_why_not": cal["why_not"]}
 
 
 def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     """Train and evaluate one (share, seed); reuse its result file when it exists (adding the
     calibration's coverage to one written before the bench measured it)."""
-    result = out / f"{share:g}-seed{seed}.json"
+    result, run = out / f"{share:g}-seed{seed}.json", out / f"{share:g}-seed{seed}"
     camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
                     settings={"samples": args.samples, **args.settings})
     measured = subset(pool, share, seed)
     if result.is_file():
         row = json.loads(result.read_text())
-        if "coverage" not in row and (out / f"{share:g}-seed{seed}").is_dir():
-            val = [p for p in measured if p.code in set(row.get("validation") or _held_out(out, share, seed))]
-            model = checkpoint.load_generator(out / f"{share:g}-seed{seed}")
-            pairs = [(p.code, p.family, p.scan, p.maps) for p in test]
-            per = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
-                               overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
-                               trivial=pool_means([p.maps for p in measured]))["per_material"]
-            row.update(calibration_row(camp, model, val, per, seed))
+        if "coverage" not in row and run.is_dir():
+            codes = set(row.get("validation") or _held_out(run))
+            _, calibration = measure(camp, checkpoint.load_generator(run), test, measured,
+                                     [p for p in measured if p.code in codes], seed)
+            row.update(calibration)
             checkpoint.write_json_atomic(result, row)
         return row
     fit, val, config = round_training(camp, measured)
     t0 = time.perf_counter()
-    trained = train(fit, out / f"{share:g}-seed{seed}", config, val_pairs=val, resume=True, progress=False)
+    trained = train(fit, run, config, val_pairs=val, resume=True, progress=False)
     train_s = time.perf_counter() - t0
-    model = checkpoint.load_generator(trained.run_dir)
-    pairs = [(p.code, p.family, p.scan, p.maps) for p in test]
-    evaluated = test_metrics(model, pairs, [], samples=setting(camp, "samples"), tile=setting(camp, "tile"),
-                             overlap=setting(camp, "overlap"), seed=seed, pixels=setting(camp, "score_pixels"),
-                             trivial=pool_means([p.maps for p in measured]))
-    metrics = evaluated["test"]
+    metrics, calibration = measure(camp, checkpoint.load_generator(trained.run_dir), test, measured, val, seed)
     row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
            "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(),
-           **{k: metrics.get(k) for k in REPORTED},
-           **calibration_row(camp, model, val, evaluated["per_material"], seed)}
+           **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
 
 
-def _held_out(out: Path, share: float, seed: int) -> list[str]:
+def _held_out(run: Path) -> list[str]:
     """The validation codes a run recorded (umat_al.checkpoint.HELDOUT)."""
-    return json.loads((out / f"{share:g}-seed{seed}" / checkpoint.HELDOUT).read_text())["held_out"]
+    return json.loads((run / checkpoint.HELDOUT).read_text())["held_out"]
 
 
 def summary(rows: list[dict]) -> list[str]:
