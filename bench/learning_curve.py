@@ -60,7 +60,7 @@ def split(pairs, *, fraction: float = 0.1, seed: int = 0):
 def subset(pool, share: float, seed: int):
     """The family-stratified random `share` (%) of the pool a campaign's cold start would pick."""
     k = min(len(pool), math.ceil(share * len(pool) / 100 - 1e-9))
-    picks = stratified_random([Candidate(p.code, p.family, 0.0, 0.0, 0.0, 0.0) for p in pool], k, seed=seed)
+    picks = stratified_random([Candidate(p.code, p.family) for p in pool], k, seed=seed)
     chosen = {c.code for c in picks}
     return [p for p in pool if p.code in chosen]
 

@@ -17,13 +17,12 @@ from typing import Any
 import numpy as np
 
 from pipelines.workspace import shrink
+from umat_al.maps import MAPS
 
 @dataclass(frozen=True)
 class Uncertainty:
     sigma_brdf: float
-    sigma_normals: float
-    sigma_rough: float
-    sigma_spec: float
+    sigma: dict[str, float]  # mean σ per map, keyed by the registry's names (umat_al.maps.MAPS)
     sigma_map: np.ndarray  # (h,w), shrunk for display
 
 
@@ -51,10 +50,8 @@ def uncertainty(model, scan_path: Path, *, samples: int, tile: int, overlap: int
     """σ_BRDF, the per-map mean σ and the σ_BRDF pixel map of one scan (MC Dropout)."""
     _, pred = _predict(model, scan_path, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
     means = pred.sigma_means or {}
-    per = {key: next((v for k, v in means.items() if k.startswith(prefix)), None)
-           for key, prefix in (("n", "norm"), ("r", "rough"), ("s", "spec"))}
-    return Uncertainty(store_value(pred.sigma_brdf), store_value(per["n"]), store_value(per["r"]),
-                       store_value(per["s"]), shrink(np.asarray(pred.sigma_brdf_map, np.float32), map_side)[0])
+    return Uncertainty(store_value(pred.sigma_brdf), {m.name: store_value(means.get(m.name)) for m in MAPS},
+                       shrink(np.asarray(pred.sigma_brdf_map, np.float32), map_side)[0])
 
 
 def finite(obj: Any) -> Any:

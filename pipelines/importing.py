@@ -27,6 +27,7 @@ from catalog.models import Scan as ScanRow
 from catalog.names import name_problem
 from catalog.splits import assign_splits
 from catalog.store import sha256_file
+from pipelines.map_columns import measurement_columns, measurement_hashes
 from umat_al import io
 from umat_al import mapio
 from umat_al.errors import BadManifest, UmatError
@@ -318,8 +319,7 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
     with cat.session() as s:
         mats = {m.code: (m.id, m.split) for m in s.scalars(select(Material))}
         sizes = {mid: (w, h) for mid, w, h in s.execute(select(ScanRow.material_id, ScanRow.width, ScanRow.height))}
-        known = {(m.material_id, m.normals_sha256, m.roughness_sha256, m.specular_sha256): m.material_id
-                 for m in s.scalars(select(Measurement))}
+        known = {(m.material_id, *measurement_hashes(m)): m.material_id for m in s.scalars(select(Measurement))}
         measured = set(known.values())
         campaigns = s.scalar(select(func.count(Campaign.id)))
 
@@ -364,9 +364,8 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
                 summary.present.append(it.code)
             else:
                 h, w = stack.size
-                s.add(Measurement(material_id=mid, normals_sha256=hashes[0], roughness_sha256=hashes[1],
-                                  specular_sha256=hashes[2], filename=it.path.name, width=w, height=h,
-                                  instrument=instrument, measured_at=when))
+                s.add(Measurement(material_id=mid, **measurement_columns(hashes), filename=it.path.name, width=w,
+                                  height=h, instrument=instrument, measured_at=when))
                 tx.event("import.measurement", it.code, sha256=list(hashes), file=str(it.path),
                          instrument=instrument)
                 summary.added.append(it.code)

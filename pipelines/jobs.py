@@ -38,6 +38,7 @@ from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, 
 from pipelines.campaigns import Pool, pool, target_count
 from pipelines.evaluation import finite, store_value, test_metrics, train_curve, uncertainty
 from pipelines.lease import Lease
+from pipelines.map_columns import score_columns, score_sigmas
 from pipelines.previews import render_previews
 from pipelines.recipe import round_training, setting
 from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, preview_path, round_dir,
@@ -324,8 +325,7 @@ def score(step: Step, *, final: bool) -> str:
                 step.lease.fence(tx.session)
                 for scan_id, u in rows:
                     tx.session.add(Score(round_id=rnd.id, scan_id=scan_id, sigma_brdf=u.sigma_brdf,
-                                         sigma_normals=u.sigma_normals, sigma_rough=u.sigma_rough,
-                                         sigma_spec=u.sigma_spec, map_sha256=tx.put_bytes(npy_bytes(u.sigma_map))))
+                                         **score_columns(u.sigma), map_sha256=tx.put_bytes(npy_bytes(u.sigma_map))))
                 r = tx.session.get(Round, rnd.id)
                 r.timings = _timings(r, score_s=(r.timings or {}).get("score_s", 0.0) + time.perf_counter() - t0)
             scored += len(rows)
@@ -353,10 +353,8 @@ def _candidates(s, rnd: Round, p: Pool) -> tuple[list[Candidate], dict[str, Scor
         if code not in best or sc.sigma_brdf > best[code].sigma_brdf:
             best[code] = sc
     fam = {p.code[mid]: p.family[mid] for mid in p.candidates()}
-    nan = float("nan")
-    table = [Candidate(code, fam[code], *((best[code].sigma_brdf, best[code].sigma_normals, best[code].sigma_rough,
-                                           best[code].sigma_spec) if code in best else (nan, nan, nan, nan)))
-             for code in sorted(fam)]
+    table = [Candidate(code, fam[code], best[code].sigma_brdf, score_sigmas(best[code])) if code in best
+             else Candidate(code, fam[code]) for code in sorted(fam)]
     return table, best
 
 
@@ -426,7 +424,7 @@ def cold_start(step: Step, *, budget: float) -> str:
     with step.cat.session() as s:
         p = pool(s, camp)
         cands = sorted(p.candidates(), key=lambda mid: p.code[mid])
-    table = [Candidate(p.code[mid], p.family[mid], 0.0, 0.0, 0.0, 0.0) for mid in cands]
+    table = [Candidate(p.code[mid], p.family[mid]) for mid in cands]
     sizes: dict[str, int] = {}
     for fam in p.family.values():
         sizes[fam] = sizes.get(fam, 0) + 1

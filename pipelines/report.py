@@ -39,6 +39,7 @@ from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
+from umat_al.maps import MAPS
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -177,9 +178,7 @@ def _picks(s, rnd: Round, folder: Path) -> list[dict]:
         picks.append({"rank": sel.rank, "code": code, "family": family, "score": sel.score,
                       "reason": sel.reason, "status": sel.status, "status_reason": sel.status_reason,
                       "sigma_brdf": sc.sigma_brdf if sc else None,
-                      "sigma_normals": sc.sigma_normals if sc else None,
-                      "sigma_rough": sc.sigma_rough if sc else None,
-                      "sigma_spec": sc.sigma_spec if sc else None,
+                      **{m.score_column: getattr(sc, m.score_column) if sc else None for m in MAPS},
                       **dict(zip(("expected_l_brdf", "expected_low", "expected_high"),
                                  expected_error(cal, sc.sigma_brdf if sc else None))),
                       "thumbnail": _image(folder, THUMBS, code), "preview": _image(folder, PREVIEWS, code)})
@@ -372,7 +371,7 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
     data = round_report_data(cat, round_id)
     folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
     picks = data["picks"]
-    html = render("round_report.html", d=data, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
+    html = render("round_report.html", d=data, maps=MAPS, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
                   previews=_images(folder, picks, "preview"),
                   metric_labels=plots.METRICS, trivial_names=TRIVIAL_NAMES, skill_names=SKILL_NAMES)
     folder.mkdir(parents=True, exist_ok=True)

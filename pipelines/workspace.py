@@ -29,7 +29,9 @@ from catalog.db import Catalog
 from catalog.fsck import Outside
 from catalog.models import Checkpoint, Measurement, Round, Scan
 from catalog.names import safe_child
+from pipelines.map_columns import measurement_hashes
 from umat_al.errors import UmatError
+from umat_al.maps import MAP_TAGS
 
 MODEL = "model"
 THUMBS = "thumbs"
@@ -115,11 +117,11 @@ def link_measurement(cat: Catalog, m: Measurement, code: str, folder: Path) -> P
     """The path to read a stored measurement from: `{code}.exr`, or `{code}_normal.png` and siblings."""
     maps = folder / "maps"
     suffix = _suffix(m.filename, ".exr")
-    hashes = (m.normals_sha256, m.roughness_sha256, m.specular_sha256)
+    hashes = measurement_hashes(m)
     if len(set(hashes)) == 1:
         return _link(cat.store.path(hashes[0]), safe_child(maps, f"{code}{suffix}"))
-    links = [_link(cat.store.path(sha), safe_child(maps, f"{code}_{name}{suffix}"))
-             for sha, name in zip(hashes, ("normal", "roughness", "specular"))]
+    links = [_link(cat.store.path(sha), safe_child(maps, f"{code}_{tag}{suffix}"))
+             for sha, tag in zip(hashes, MAP_TAGS)]
     return links[0]
 
 

@@ -12,8 +12,7 @@ from umat_al.strategies import (STRATEGIES, Candidate, get_strategy, ordinal, st
 
 
 def cand(code, family="satin", brdf=-3.0, normals=0.1, rough=0.1, spec=0.1):
-    return Candidate(code, family, sigma_brdf=brdf, sigma_normals=normals, sigma_rough=rough,
-                     sigma_spec=spec)
+    return Candidate(code, family, sigma_brdf=brdf, sigma={"normals": normals, "roughness": rough, "specular": spec})
 
 
 TABLE = [cand("A", brdf=-3.0, normals=0.5, rough=0.01, spec=0.2),

@@ -100,7 +100,7 @@ def test_identical_samples_give_the_floor(dtype):
     maps = sigma_maps(same)
     for name in ("normals", "roughness", "specular"):
         assert torch.equal(maps[name], torch.zeros(24, 20, dtype=dtype))
-        assert maps[f"{name}_mean"] == 0.0
+        assert float(maps[name].mean()) == 0.0
     assert sigma_brdf(same, pixels=50)[0] == pytest.approx(math.log(EPS), abs=1e-6)
 
 
@@ -113,14 +113,14 @@ def test_sigma_maps_hand_values():
     maps = sigma_maps(samples)
     torch.testing.assert_close(maps["normals"], torch.full((4, 4), math.sqrt(0.5)))
     torch.testing.assert_close(maps["roughness"], torch.full((4, 4), 0.2))
-    assert maps["specular_mean"] == 0.0 and maps["roughness_mean"] == pytest.approx(0.2)
+    assert float(maps["specular"].mean()) == 0.0 and float(maps["roughness"].mean()) == pytest.approx(0.2)
 
 
 def test_spread_raises_sigma():
     low, high = spread_samples(spread=0.01), spread_samples(spread=0.1)
     assert sigma_brdf(low)[0] < sigma_brdf(high)[0]
     for name in ("normals", "roughness", "specular"):
-        assert sigma_maps(low)[f"{name}_mean"] < sigma_maps(high)[f"{name}_mean"]
+        assert float(sigma_maps(low)[name].mean()) < float(sigma_maps(high)[name].mean())
 
 
 def test_stratified_pixels_one_per_cell_and_fixed():
@@ -167,14 +167,14 @@ def test_mc_predict_shapes_and_deterministic_prediction():
     torch.testing.assert_close(result.prediction, model(x[None])[0])
     assert set(result.sigma_maps) == {"normals", "roughness", "specular"}
     assert all(m.shape == (32, 32) for m in result.sigma_maps.values()) and result.sigma_brdf_map.shape == (32, 32)
-    assert result.sigma_brdf > math.log(EPS) + 1 and result.sigma_normals > 0
+    assert result.sigma_brdf > math.log(EPS) + 1 and result.sigma_means["normals"] > 0
     assert set(result.timings) == {"trunk", "heads", "sigma", "total"}
 
 
 def test_no_dropout_gives_the_floor():
     result = mc_predict(TinySampler(p=0.0), scan(), samples=4, seed=0)
     assert result.sigma_brdf == pytest.approx(math.log(EPS), abs=1e-6)
-    assert result.sigma_roughness == 0.0 and result.sigma_normals == 0.0
+    assert result.sigma_means["roughness"] == 0.0 and result.sigma_means["normals"] == 0.0
 
 
 def test_sigma_grows_with_dropout_rate():
@@ -184,8 +184,9 @@ def test_sigma_grows_with_dropout_rate():
     for p in rates:
         model = TinySampler(p=p)  # same weights (same init seed), only the rate differs
         results.append([mc_predict(model, x, samples=10, seed=s) for s in (0, 1)])
-    for key in ("sigma_brdf", "sigma_normals", "sigma_roughness", "sigma_specular"):
-        means = [sum(getattr(r, key) for r in rs) / len(rs) for rs in results]
+    for key in ("sigma_brdf", "normals", "roughness", "specular"):
+        value = (lambda r: r.sigma_brdf) if key == "sigma_brdf" else (lambda r, key=key: r.sigma_means[key])
+        means = [sum(value(r) for r in rs) / len(rs) for rs in results]
         assert means[0] < means[1] < means[2], (key, means)
 
 
@@ -235,7 +236,7 @@ def test_pixel_subset_runs_heads_on_the_grid_and_stays_close():
     assert sub.prediction.shape == (5, 48, 48) and sub.pixel_index.shape == (16, 16)
     assert sub.sigma_brdf_map.shape == (16, 16) and sub.sigma_maps["specular"].shape == (16, 16)
     assert sub.sigma_brdf == pytest.approx(full.sigma_brdf, abs=0.05 * abs(full.sigma_brdf))
-    assert sub.sigma_roughness == pytest.approx(full.sigma_roughness, rel=0.25)
+    assert sub.sigma_means["roughness"] == pytest.approx(full.sigma_means["roughness"], rel=0.25)
     naive = mc_predict_naive(model, x, samples=8, seed=0, pixels=256)
     assert torch.equal(naive.pixel_index, sub.pixel_index) and naive.sigma_brdf_map.shape == (16, 16)
 

@@ -60,7 +60,7 @@ import numpy as np
 
 from umat_al import __version__, io, mapio
 from umat_al.errors import UmatError
-from umat_al.maps import CHANNELS, MapStack
+from umat_al.maps import CHANNELS, MAP_TAGS, MapStack
 
 FORMATS = ("materialx", "gltf", "maps")
 #: F0 = SPECULAR_F0 · specular, as `umat_al.render` (kept here so this module needs no torch).
@@ -170,8 +170,8 @@ def write_textures(folder: Path, swatch: Swatch) -> dict[str, Path]:
     maps = swatch.maps.validate(swatch.code)
     if swatch.base_color.shape != maps.normals.shape:
         raise UmatError(f"{swatch.code}: scan is {swatch.base_color.shape[1:]} but its maps are {maps.size}")
-    planes = {"basecolor": swatch.base_color, "normal": (maps.normals + 1.0) / 2.0,
-              "roughness": maps.roughness, "specular": maps.specular}
+    planes = {"basecolor": swatch.base_color,
+              **{m.tag: (arr + 1.0) / 2.0 if m.vector else arr for m, arr in maps.arrays()}}
     folder.mkdir(parents=True, exist_ok=True)
     return {name: _write_png(folder / texture_name(swatch.code, name), arr, swatch, name, srgb=name == "basecolor")
             for name, arr in planes.items()}
@@ -180,7 +180,7 @@ def write_textures(folder: Path, swatch: Swatch) -> dict[str, Path]:
 def write_exr(path: Path, swatch: Swatch) -> Path:
     """The float32 stack as `umat_al.mapio` reads it (channels CHANNELS), with the conventions."""
     arr = swatch.maps.validate(swatch.code).to_array()
-    words = "; ".join(f"{k}: {DESCRIPTIONS[k]}" for k in ("normal", "roughness", "specular"))
+    words = "; ".join(f"{k}: {DESCRIPTIONS[k]}" for k in MAP_TAGS)
     spec = _spec(arr, "openexr", 32, swatch, "stack", "raw", words.replace("rgb = (n + 1) / 2", "n as is"))
     spec.channelnames = CHANNELS
     spec.attribute("compression", "zip")
@@ -191,7 +191,7 @@ def read_swatch(folder: str | Path, code: str) -> tuple[np.ndarray, MapStack]:
     """(base colour (3,H,W) linear, maps) read back from the textures `write_textures` wrote."""
     folder = Path(folder)
     base = io.read_scan(folder / texture_name(code, "basecolor")).rgb
-    return base, mapio.read_maps(folder / texture_name(code, "normal"))
+    return base, mapio.read_maps(folder / texture_name(code, MAP_TAGS[0]))
 
 
 # --- MaterialX --------------------------------------------------------------------------------------

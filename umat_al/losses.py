@@ -24,10 +24,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from umat_al.errors import UmatError
+from umat_al.maps import SLICES
 from umat_al.render import LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
-#: (name, channels) of the per-map L1 terms, in CHANNELS order.
-_MAP_SLICES = (("normals", slice(0, 3)), ("roughness", slice(3, 4)), ("specular", slice(4, 5)))
 
 
 @dataclass(frozen=True)
@@ -81,7 +80,7 @@ def _rng_device(generator: torch.Generator | None) -> torch.device:
 
 def l1_per_map(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
     """Mean absolute error of each map: {'normals', 'roughness', 'specular'} -> scalar."""
-    return {name: (pred[:, sl] - target[:, sl]).abs().mean() for name, sl in _MAP_SLICES}
+    return {name: (pred[:, sl] - target[:, sl]).abs().mean() for name, sl in SLICES.items()}
 
 
 #: Inside L_render's cube root: |x|^(2/3) has an infinite slope at 0, (x² + ε)^(1/3) a bounded one

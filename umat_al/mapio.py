@@ -17,23 +17,23 @@ import numpy as np
 
 from umat_al.errors import BadMaps, UnreadableImage, UnwritableImage
 from umat_al.io import FORMATS, Scan, atomic_image, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
-from umat_al.maps import CHANNELS, MAP_NAMES, MapStack
+from umat_al.maps import CHANNELS, MAP_TAGS, MAPS, MapStack
 
 _MAP_SUFFIXES = (".png", ".tif", ".tiff")
 
 
 def _stem_of(path: Path) -> str:
     stem = path.stem
-    for name in MAP_NAMES:
-        if stem.endswith(f"_{name}"):
-            return stem[: -len(name) - 1]
+    for tag in MAP_TAGS:
+        if stem.endswith(f"_{tag}"):
+            return stem[: -len(tag) - 1]
     return stem
 
 
 def _map_paths(path: Path) -> list[Path]:
     """Where write_maps puts the per-map files for `path` (STEM.png or STEM_normal.png...)."""
     stem = _stem_of(path)
-    return [path.with_name(f"{stem}_{name}{path.suffix}") for name in MAP_NAMES]
+    return [path.with_name(f"{stem}_{tag}{path.suffix}") for tag in MAP_TAGS]
 
 
 def map_files(path: str | os.PathLike) -> list[Path]:
@@ -93,13 +93,14 @@ def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapS
     if path.suffix.lower() == ".exr":
         return _read_maps_exr(path, limit).validate(str(path)).normalised()
     files = map_files(path)
-    normal, rough, spec = (_read_map_file(f, c, limit) for f, c in zip(files, (3, 1, 1)))
-    for f, arr in zip(files[1:], (rough, spec)):
-        if arr.shape[1:] != normal.shape[1:]:
+    arrays = [_read_map_file(f, m.channels, limit) for f, m in zip(files, MAPS)]
+    for f, arr in zip(files[1:], arrays[1:]):
+        if arr.shape[1:] != arrays[0].shape[1:]:
             raise BadMaps(f"{f}: is {arr.shape[2]}x{arr.shape[1]} but {files[0].name} is "
-                          f"{normal.shape[2]}x{normal.shape[1]}")
+                          f"{arrays[0].shape[2]}x{arrays[0].shape[1]}")
     source = ", ".join(str(f) for f in files)
-    return MapStack(2.0 * normal - 1.0, rough, spec).validate(source).normalised()
+    decoded = {m.name: 2.0 * arr - 1.0 if m.vector else arr for m, arr in zip(MAPS, arrays)}
+    return MapStack(**decoded).validate(source).normalised()
 
 
 def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) -> list[Path]:
@@ -124,9 +125,9 @@ def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) 
 
         return [atomic_image(path, write)]
     fmt = FORMATS[suffix]
-    encoded = np.clip((stack.normals + 1.0) / 2.0, 0.0, 1.0)
     written = []
-    for target, arr in zip(_map_paths(path), (encoded, stack.roughness, stack.specular)):
+    for target, (m, arr) in zip(_map_paths(path), stack.arrays()):
+        arr = np.clip((arr + 1.0) / 2.0, 0.0, 1.0) if m.vector else arr
         written.append(write_oiio(target, fmt, oiio_spec(arr, fmt, 16, data=True), quantise(arr, 16, fmt)))
     return written
 

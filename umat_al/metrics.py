@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from umat_al.errors import BadMaps
+from umat_al.maps import N_CHANNELS, SLICES
 from umat_al.render import GREY_ALBEDO, LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
 #: table2's keys, in the paper's column order (ρ^S, ρ^R, L∠, L1^S, L1^R, L_BRDF): the one vocabulary of
@@ -42,7 +43,8 @@ MI_BINS = 32
 #: inhomogeneity is rounding, not texture.  MI is floored at _MI_FLOOR before 1/MI.
 H_FLOOR = 1e-6
 _MI_FLOOR = 1e-12
-_CHANNEL = {"roughness": 3, "specular": 4}
+#: The stacked layout's slices (umat_al.maps registry): the paper's metrics are about these three maps.
+_NRM, _RGH, _SPC = SLICES["normals"], SLICES["roughness"], SLICES["specular"]
 _LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709, the scan's grey for homogeneity and MI
 
 
@@ -79,10 +81,11 @@ def angular_error_deg(n_gt: torch.Tensor, n_pred: torch.Tensor) -> float:
 
 
 def _stack(m: torch.Tensor, name: str) -> torch.Tensor:
-    if m.ndim != 3 or m.shape[0] != 5:
-        raise BadMaps(f"{name}: map stack has shape {tuple(m.shape)}, expected (5, H, W)")
-    m = m.detach().float()
-    return torch.cat([F.normalize(m[:3], dim=0, eps=1e-12), m[3:]], dim=0)
+    if m.ndim != 3 or m.shape[0] != N_CHANNELS:
+        raise BadMaps(f"{name}: map stack has shape {tuple(m.shape)}, expected ({N_CHANNELS}, H, W)")
+    m = m.detach().float().clone()
+    m[_NRM] = F.normalize(m[_NRM], dim=0, eps=1e-12)
+    return m
 
 
 def l_brdf(gt: torch.Tensor, pred: torch.Tensor, *, pairs: torch.Tensor = LIGHT_VIEW_PAIRS,
@@ -102,8 +105,8 @@ def l_brdf(gt: torch.Tensor, pred: torch.Tensor, *, pairs: torch.Tensor = LIGHT_
     rows = rows_per_chunk or max(1, (1 << 21) // (len(pairs) * width))
     total = 0.0
     for top in range(0, height, rows):
-        fg, fp = (brdf_grey(m[None, :3, top:top + rows], m[None, 3:4, top:top + rows], m[None, 4:5, top:top + rows],
-                            light, view, albedo=albedo)[0] for m in (g, p))
+        fg, fp = (brdf_grey(m[None, _NRM, top:top + rows], m[None, _RGH, top:top + rows],
+                            m[None, _SPC, top:top + rows], light, view, albedo=albedo)[0] for m in (g, p))
         per_pixel = (cos2 * (fg - fp).square()).pow(1.0 / 3.0).mean(0).sqrt()
         total += float(per_pixel.double().sum())
     return total / (height * width)
@@ -112,14 +115,14 @@ def l_brdf(gt: torch.Tensor, pred: torch.Tensor, *, pairs: torch.Tensor = LIGHT_
 def table2(gt: torch.Tensor, pred: torch.Tensor) -> dict[str, float]:
     """The paper's per-material accuracy metrics for (5,H,W) stacks, keys TABLE2_KEYS:
     rho_/l1_ specular and roughness, angular_deg (normals, degrees), l_brdf (Eq. 3)."""
-    if gt.shape != pred.shape or gt.ndim != 3 or gt.shape[0] != 5:
-        raise BadMaps(f"table2: need two (5,H,W) stacks of the same shape, got {tuple(gt.shape)} and {tuple(pred.shape)}")
+    if gt.shape != pred.shape or gt.ndim != 3 or gt.shape[0] != N_CHANNELS:
+        raise BadMaps(f"table2: need two ({N_CHANNELS},H,W) stacks of the same shape, got {tuple(gt.shape)} and {tuple(pred.shape)}")
     return {
-        "spec_rho": pearson(gt[4], pred[4]),
-        "rough_rho": pearson(gt[3], pred[3]),
-        "angular_deg": angular_error_deg(gt[:3], pred[:3]),
-        "spec_l1": l1(gt[4], pred[4]),
-        "rough_l1": l1(gt[3], pred[3]),
+        "spec_rho": pearson(gt[_SPC], pred[_SPC]),
+        "rough_rho": pearson(gt[_RGH], pred[_RGH]),
+        "angular_deg": angular_error_deg(gt[_NRM], pred[_NRM]),
+        "spec_l1": l1(gt[_SPC], pred[_SPC]),
+        "rough_l1": l1(gt[_RGH], pred[_RGH]),
         "l_brdf": l_brdf(gt, pred),
     }
 
@@ -193,21 +196,21 @@ def artifacts(scan: torch.Tensor, pred: torch.Tensor, *, ppi: float | None = Non
     The thresholds were tuned on 1000-PPI scans with a 128-px box; on clamped boxes they are a guide.
     """
     grey = _grey(scan)
-    if pred.ndim != 3 or pred.shape[0] != 5 or pred.shape[-2:] != grey.shape:
-        raise BadMaps(f"artifacts: prediction {tuple(pred.shape)} must be (5,H,W) with the scan's size "
+    if pred.ndim != 3 or pred.shape[0] != N_CHANNELS or pred.shape[-2:] != grey.shape:
+        raise BadMaps(f"artifacts: prediction {tuple(pred.shape)} must be ({N_CHANNELS},H,W) with the scan's size "
                       f"{tuple(grey.shape)}")
     requested = box_side(ppi)
     side = max(1, min(requested, min(grey.shape) // 2))
     h_scan = homogeneity(grey, side)
     out: dict = {"ppi": DEFAULT_PPI if ppi is None else float(ppi), "box_side": side,
                  "box_side_requested": requested, "box_clamped": side != requested, "h_scan": h_scan}
-    for name, channel in _CHANNEL.items():
-        m = pred[channel].detach().double()
+    for name in ARTIFACT_THRESHOLDS:
+        m = pred[SLICES[name]][0].detach().double()
         e1 = homogeneity(m, side)
         e = (e1, e1 / max(h_scan, H_FLOOR), 1.0 / max(mutual_information(grey, m), _MI_FLOOR))
         exceeds = [bool(v > t) for v, t in zip(e, ARTIFACT_THRESHOLDS[name])]
         out[name] = {"e1": e[0], "e2": e[1], "e3": e[2], "exceeds": exceeds, "artifact": sum(exceeds) >= 2}
-    out["artifact"] = any(out[name]["artifact"] for name in _CHANNEL)
+    out["artifact"] = any(out[name]["artifact"] for name in ARTIFACT_THRESHOLDS)
     return out
 
 
@@ -220,11 +223,11 @@ SKILL_KEYS = ("l_brdf", "angular_deg")
 def trivial_maps(like: torch.Tensor, roughness: float, specular: float) -> torch.Tensor:
     """The trivial predictor's (5,H,W) stack, of the shape, float dtype and device of the stack
     `like`: flat normals (0, 0, 1), and `roughness` and `specular` everywhere."""
-    if like.ndim != 3 or like.shape[0] != 5:
-        raise BadMaps(f"trivial_maps: map stack has shape {tuple(like.shape)}, expected (5, H, W)")
+    if like.ndim != 3 or like.shape[0] != N_CHANNELS:
+        raise BadMaps(f"trivial_maps: map stack has shape {tuple(like.shape)}, expected ({N_CHANNELS}, H, W)")
     out = torch.zeros(like.shape, dtype=like.dtype if like.is_floating_point() else torch.float32,
                       device=like.device)
-    out[2], out[3], out[4] = 1.0, roughness, specular
+    out[_NRM.stop - 1], out[_RGH], out[_SPC] = 1.0, roughness, specular
     return out
 
 
@@ -233,9 +236,9 @@ def stack_means(stacks: Iterable) -> tuple[float, float]:
     equally whatever its size: the trivial predictor's constants for a pool."""
     means = []
     for m in stacks:
-        if m.ndim != 3 or m.shape[0] != 5:
-            raise BadMaps(f"stack_means: map stack has shape {tuple(m.shape)}, expected (5, H, W)")
-        means.append([float(np.asarray(m[c], dtype=np.float64).mean()) for c in (3, 4)])
+        if m.ndim != 3 or m.shape[0] != N_CHANNELS:
+            raise BadMaps(f"stack_means: map stack has shape {tuple(m.shape)}, expected ({N_CHANNELS}, H, W)")
+        means.append([float(np.asarray(m[sl], dtype=np.float64).mean()) for sl in (_RGH, _SPC)])
     if not means:
         raise BadMaps("stack_means: no map stacks to average (the trivial predictor needs measured materials)")
     roughness, specular = np.mean(means, axis=0)

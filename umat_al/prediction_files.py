@@ -65,9 +65,9 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
     out.mkdir(parents=True, exist_ok=True)
     stack = MapStack.from_array(pred.maps)
     files = [p.name for p in mapio.write_maps(out / "maps.exr", stack)]
-    for name, arr, srgb in (("scan", scan.rgb, True), ("normal", (stack.normals + 1) / 2, False),
-                            ("roughness", stack.roughness, False), ("specular", stack.specular, False)):
-        files.append(io.write_preview(out / f"{name}.png", arr, srgb=srgb).name)
+    files.append(io.write_preview(out / "scan.png", scan.rgb, srgb=True).name)
+    for m, arr in stack.arrays():
+        files.append(io.write_preview(out / f"{m.tag}.png", (arr + 1) / 2 if m.vector else arr, srgb=False).name)
     scales = {}
     if pred.sigma is not None:
         for name, s in {**pred.sigma, "brdf": pred.sigma_brdf_map}.items():

@@ -6,7 +6,7 @@ score is not finite (NaN, ±inf) go last, in code order, with a reason saying so
 are ordered by code, so an ordering never depends on the table's row order; every pick gets
 a rank (1 = measure first) and a one-line reason.
 
-    table = [Candidate("C001", "satin", sigma_brdf=-2.31, sigma_normals=0.04, ...), ...]
+    table = [Candidate("C001", "satin", sigma_brdf=-2.31, sigma={"normals": 0.04, ...}), ...]
     picks = get_strategy("sigma_brdf").select(table, k=5)
 
 Pure: numpy only, no catalog, no torch.
@@ -18,24 +18,25 @@ import inspect
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
 from umat_al.errors import UmatError, UnknownStrategy
+from umat_al.maps import MAP_BY_NAME
 
 
 @dataclass(frozen=True)
 class Candidate:
-    """One unmeasured material with its uncertainties (σ_BRDF is a log value; per-map σ are stds)."""
+    """One unmeasured material with its uncertainties: σ_BRDF (a log value) and the mean σ (a
+    std) of each map, keyed by the map registry's names (`umat_al.maps.MAPS`); a material not
+    scored yet has NaN for σ_BRDF and no per-map σ."""
 
     code: str
     family: str
-    sigma_brdf: float
-    sigma_normals: float
-    sigma_rough: float
-    sigma_spec: float
+    sigma_brdf: float = math.nan
+    sigma: Mapping[str, float] = field(default_factory=dict)
     embedding: np.ndarray | None = None
 
 
@@ -64,6 +65,10 @@ def _num(x: float) -> str:
 
 def _column(table: Sequence[Candidate], name: str) -> np.ndarray:
     return np.array([getattr(c, name) for c in table], dtype=np.float64)
+
+
+def _map_sigma(table: Sequence[Candidate], name: str) -> np.ndarray:
+    return np.array([c.sigma.get(name, math.nan) for c in table], dtype=np.float64)
 
 
 class Strategy:
@@ -141,22 +146,32 @@ class SigmaBrdf(Strategy):
     name, label, column = "sigma_brdf", "\u03c3_BRDF", "sigma_brdf"
 
 
-class SigmaNormals(Strategy):
+class SigmaMap(Strategy):
+    """Baseline: highest mean per-pixel σ of one map (`map`, a registry name) first; its name is
+    the map's `score_column` (`umat_al.maps.MAPS`)."""
+
+    map: ClassVar[str]
+
+    def compute_score(self, table: Sequence[Candidate]) -> np.ndarray:
+        return _map_sigma(table, self.map)
+
+
+class SigmaNormals(SigmaMap):
     """Baseline: highest mean per-pixel σ of the normal map first."""
 
-    name, label, column = "sigma_normals", "\u03c3_normals", "sigma_normals"
+    name, label, map = MAP_BY_NAME["normals"].score_column, "\u03c3_normals", "normals"
 
 
-class SigmaRough(Strategy):
+class SigmaRough(SigmaMap):
     """Baseline: highest mean per-pixel σ of the roughness map first."""
 
-    name, label, column = "sigma_rough", "\u03c3_rough", "sigma_rough"
+    name, label, map = MAP_BY_NAME["roughness"].score_column, "\u03c3_rough", "roughness"
 
 
-class SigmaSpec(Strategy):
+class SigmaSpec(SigmaMap):
     """Baseline: highest mean per-pixel σ of the specular map first."""
 
-    name, label, column = "sigma_spec", "\u03c3_spec", "sigma_spec"
+    name, label, map = MAP_BY_NAME["specular"].score_column, "\u03c3_spec", "specular"
 
 
 class Random(Strategy):

@@ -38,6 +38,7 @@ from typing import Protocol
 
 import torch
 
+from umat_al.maps import SLICES
 from umat_al.render import ALPHA_MIN, GREY_ALBEDO, LIGHT_VIEW_PAIRS, SPECULAR_F0, half_vectors, light_cosine
 
 #: ε inside Eq. (2)'s log: the floor for identical samples is log(EPS).
@@ -67,12 +68,10 @@ class McPrediction:
 
     prediction: torch.Tensor          # (5,H,W) deterministic (no dropout)
     samples: int                      # N
-    sigma_maps: dict[str, torch.Tensor]  # 'normals', 'roughness', 'specular'
+    sigma_maps: dict[str, torch.Tensor]  # per map of the registry (umat_al.maps.MAPS): 'normals', …
     sigma_brdf: float                 # Eq. (2)
     sigma_brdf_map: torch.Tensor      # per-pixel log term of Eq. (2)
-    sigma_normals: float              # spatial means of sigma_maps
-    sigma_roughness: float
-    sigma_specular: float
+    sigma_means: dict[str, float]     # spatial means of sigma_maps
     pixel_index: torch.Tensor | None  # (gh,gw) flat indices into H×W, None: every pixel
     timings: dict[str, float]         # seconds: trunk, heads, sigma, total
 
@@ -192,15 +191,12 @@ def _std(x: torch.Tensor) -> torch.Tensor:
     return (x - x[:1]).var(dim=0, correction=0)
 
 
-def sigma_maps(samples: torch.Tensor) -> dict[str, torch.Tensor | float]:
-    """Per-map σ of samples (N,5,H,W): 'normals' (vector std sqrt(Σ_c var n_c)), 'roughness',
-    'specular' (population std), each (H,W); and 'normals_mean', 'roughness_mean',
-    'specular_mean', their spatial means (floats)."""
+def sigma_maps(samples: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-map σ of samples (N,5,H,W), each (H,W), keyed by the registry's map names: the
+    population std, sqrt(Σ_c var) over a vector map's channels ('normals')."""
     samples = _check_samples(samples)
     with torch.no_grad():
-        maps = {"normals": _std(samples[:, :3]).sum(0).sqrt(), "roughness": _std(samples[:, 3]).sqrt(),
-                "specular": _std(samples[:, 4]).sqrt()}
-    return {**maps, **{f"{k}_mean": float(v.double().mean()) for k, v in maps.items()}}
+        return {name: _std(samples[:, sl]).sum(0).sqrt() for name, sl in SLICES.items()}
 
 
 # --- sampling ------------------------------------------------------------------------------
@@ -245,9 +241,8 @@ def _summarise(prediction: torch.Tensor, draws: torch.Tensor, index: torch.Tenso
     end = _clock(draws.device)
     return McPrediction(
         prediction=prediction, samples=len(draws),
-        sigma_maps={k: maps[k] for k in ("normals", "roughness", "specular")},
-        sigma_brdf=value, sigma_brdf_map=pixel_map, sigma_normals=maps["normals_mean"],
-        sigma_roughness=maps["roughness_mean"], sigma_specular=maps["specular_mean"], pixel_index=index,
+        sigma_maps=maps, sigma_brdf=value, sigma_brdf_map=pixel_map,
+        sigma_means={k: float(v.double().mean()) for k, v in maps.items()}, pixel_index=index,
         timings={**times, "sigma": end - t0, "total": end - start})
 
 

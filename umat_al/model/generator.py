@@ -25,10 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from umat_al.maps import MAPS
 from umat_al.model.blocks import LinearAttention, MobileViTBlock, ResBlock, pad_to_multiple
 
-#: The generator's maps, in output channel order, with their channel counts.
-MAPS = (("normals", 3), ("roughness", 1), ("specular", 1))
 
 
 class Encoder(nn.Module):
@@ -161,8 +160,8 @@ class Generator(nn.Module):
         self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups)
                                       for _ in MAPS[:1 if shared_decoder else None])
         head = dict(hidden=head_hidden, layers=head_layers, p_drop=p_drop)
-        self.mlps = nn.ModuleList(Head(widths[0], ch, **head) if head_count == 1 else
-                                  HeadEnsemble(head_count, widths[0], ch, **head) for _, ch in MAPS)
+        self.mlps = nn.ModuleList(Head(widths[0], m.channels, **head) if head_count == 1 else
+                                  HeadEnsemble(head_count, widths[0], m.channels, **head) for m in MAPS)
 
     @property
     def embed_dim(self) -> int:
@@ -182,8 +181,8 @@ class Generator(nn.Module):
 
     def heads(self, feats: list[torch.Tensor], *, sample: bool = False) -> torch.Tensor:
         """Trunk features -> maps (B,5,H,W); dropout in the MLPs iff `sample`."""
-        normals, rough, spec = (head(f, sample=sample) for head, f in zip(self.mlps, feats))
-        return torch.cat([to_normals(normals), torch.sigmoid(rough), torch.sigmoid(spec)], dim=1)
+        outs = (head(f, sample=sample) for head, f in zip(self.mlps, feats))
+        return torch.cat([to_normals(o) if m.vector else torch.sigmoid(o) for m, o in zip(MAPS, outs)], dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Maps (B,5,H,W); dropout active in train mode (regular dropout training), off in eval mode."""
