@@ -34,7 +34,7 @@ import torch
 from catalog.models import Campaign
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
-from pipelines.report import fmt
+from pipelines.formatting import fmt
 from pipelines.recipe import parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library

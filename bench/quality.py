@@ -28,6 +28,7 @@ import torch
 from umat_al.checkpoint import find, load_generator, write_json_atomic
 from umat_al.data import holdout_split, read_library
 from umat_al.evaluation import evaluate_pairs
+from umat_al.metric_names import TABLE2_KEYS
 from umat_al.train import TrainConfig, train
 
 
@@ -98,14 +99,15 @@ def main() -> None:
                          "per_material": report["per_material"]}
         write_json_atomic(args.out / "quality.json", {"settings": vars(args) | {"out": str(args.out)},
                                                       "held_out": [p.code for p in held], "results": results})
-    keys = list(results["baseline"]["metrics"])
+    keys = list(TABLE2_KEYS)
     print("\n| model | steps | CPU min | " + " | ".join(keys) + " | artifact rate | Pearson(σ_BRDF, L_BRDF) |")
     print("|---" * (len(keys) + 5) + "|")
     for name, r in results.items():
-        rho = r["pearson_sigma_lbrdf"]
+        test = r["test"]
+        rho = test["pearson_sigma_lbrdf"]
         print(f"| {name} | {r['train']['step']} | {r['train']['cpu_s'] / 60:.1f} | "
-              + " | ".join(f"{r['metrics'][k]:.4f}" for k in keys)
-              + f" | {r['artifact_rate']:.3f} | {'n/a' if rho is None else f'{rho:.3f}'} |")
+              + " | ".join(f"{test[k]:.4f}" for k in keys)
+              + f" | {test['artifact_rate']:.3f} | {'n/a' if rho is None else f'{rho:.3f}'} |")
 
 
 if __name__ == "__main__":

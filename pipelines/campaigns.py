@@ -31,7 +31,7 @@ from pipelines.recipe import check_settings, setting
 from pipelines.stopping import describe as describe_rule
 from umat_al.errors import UmatError
 from umat_al.sizes import PRESETS
-from umat_al.strategies import get_strategy
+from umat_al.strategies import check_campaign_strategy, get_strategy, strategy_class
 
 DEFAULT_BUDGETS = (10.0, 20.0, 40.0, 60.0, 80.0, 100.0)
 #: tiny: on a CPU it learns more per minute than small (issue 8's measurements, docs/learning.md).
@@ -80,13 +80,14 @@ def target_count(budget: float, n_pool: int) -> int:
     return min(n_pool, math.ceil(budget * n_pool / 100 - 1e-9))
 
 
-#: The strategy of a round 0 that picks the first materials (family-stratified) with no model yet.
-COLD_START = "cold_start"
+def is_cold_start(rnd: Round) -> bool:
+    """A round 0 that picks the first materials with no model (strategy `umat_al.strategies.COLD_START`)."""
+    return not strategy_class(rnd.strategy).uses_model
 
 
 def is_final(camp: Campaign, rnd: Round) -> bool:
     """The last budget's round: it trains and evaluates but selects nothing."""
-    return rnd.strategy != COLD_START and rnd.budget >= max(camp.budgets)
+    return not is_cold_start(rnd) and rnd.budget >= max(camp.budgets)
 
 
 def stop_of(rnd: Round | None) -> dict[str, Any] | None:
@@ -109,7 +110,7 @@ def stop_rule(camp: Campaign) -> str:
 
 def next_budget(camp: Campaign, rnd: Round) -> float | None:
     """The budget the round after `rnd` trains at (None after the last)."""
-    if rnd.strategy == COLD_START:
+    if is_cold_start(rnd):
         return rnd.budget
     later = [b for b in camp.budgets if b > rnd.budget]
     return min(later) if later else None
@@ -122,7 +123,7 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = DEFAULT_STRATEGY
                     settings: dict[str, Any] | None = None, actor: str = "cli") -> Campaign:
     """Add a campaign; every setting is checked first (nothing is written on an error)."""
     name = check_campaign_name(name.strip())  # it names the campaign's folder under the runs directory
-    get_strategy(strategy)
+    check_campaign_strategy(strategy)
     budgets = check_budgets(budgets)
     if preset not in PRESETS:
         raise UmatError(f"unknown model preset {preset!r}; known: {', '.join(PRESETS)}")

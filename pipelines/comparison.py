@@ -30,11 +30,10 @@ from catalog.db import Catalog, shown
 from catalog.models import Campaign, Material, Round, Selection
 from catalog.names import safe_child
 from pipelines import plots
-from pipelines.report import dump_json, fmt, render
-from pipelines.campaigns import COLD_START
+from pipelines.formatting import dump_json, fmt, is_number, render_template
+from pipelines.campaigns import is_cold_start
 from pipelines.recipe import DEFAULTS, setting
-from pipelines.seed_stats import (bootstrap_mean, excludes_zero, finite, match_share, over_seeds,
-                                  paired_differences, t_interval)
+from pipelines.seed_stats import bootstrap_mean, excludes_zero, match_share, over_seeds, paired_differences, t_interval
 from pipelines.shared_models import reused
 from pipelines.stopping import would_stop
 from pipelines.workspace import round_dir, runs_dir
@@ -100,7 +99,7 @@ def _point(cat: Catalog, camp: Campaign, r: Round) -> dict[str, Any]:
 
 def _facts(s, unit: Unit, camp: Campaign, rounds: list[Round], pts: list[dict]) -> dict[str, Any]:
     """A campaign's set-up, where it stands, its cold-start pick and its seconds by kind of work."""
-    cold = next((r for r in rounds if r.strategy == COLD_START), None)
+    cold = next((r for r in rounds if is_cold_start(r)), None)
     picks = [] if cold is None else list(s.scalars(
         select(Material.code).join(Selection, Selection.material_id == Material.id)
         .where(Selection.round_id == cold.id).order_by(Material.code)))
@@ -144,7 +143,7 @@ def level(points: dict[str, dict], metric: str) -> dict[str, Any]:
     """One strategy's `metric` at one budget over seeds, with the bootstrap interval over test materials."""
     stats = over_seeds({seed: p["test"].get(metric) for seed, p in points.items()})
     if metric in PER_MATERIAL:
-        stats["ci"] = bootstrap_mean([np.array([row.get(metric) if finite(row.get(metric)) else np.nan
+        stats["ci"] = bootstrap_mean([np.array([row.get(metric) if is_number(row.get(metric)) else np.nan
                                                 for row in (p.get("per_material") or {}).values()])
                                       for p in points.values()])
     return stats
@@ -183,7 +182,7 @@ def mean_series(runs: dict[str, dict[str, list[dict]]]) -> dict[str, list[dict[s
 def _cell(pairs: dict[str, tuple[dict, dict]], metric: str) -> dict[str, Any] | None:
     """`metric` of method vs baseline over the seeds both reached: levels, the difference, its intervals."""
     both = {seed: (a["test"].get(metric), b["test"].get(metric)) for seed, (a, b) in pairs.items()}
-    both = {seed: (x, y) for seed, (x, y) in both.items() if finite(x) and finite(y)}
+    both = {seed: (x, y) for seed, (x, y) in both.items() if is_number(x) and is_number(y)}
     if not both:
         return None
     lower = LABELS[metric][1]
@@ -239,11 +238,11 @@ def match_shares(series: dict[str, list[dict]], *, method: str = METHOD, baselin
         return None
     lower = LABELS[metric][1]
     curve = [(p["budget"], p["test"].get(metric)) for p in series[method]]
-    reached = max((b for b, v in curve if finite(v)), default=None)
+    reached = max((b for b, v in curve if is_number(v)), default=None)
     rows = []
     for p in series[baseline]:
         target = p["test"].get(metric)
-        needs = match_share(curve, target, lower=lower) if finite(target) else None
+        needs = match_share(curve, target, lower=lower) if is_number(target) else None
         rows.append({"budget": p["budget"], "baseline": target, "needs": needs,
                      "materials": math.ceil(needs * pool / 100 - 1e-9) if needs is not None else None,
                      "saving": p["budget"] - needs if needs is not None else None,
@@ -346,19 +345,19 @@ def _verdict(b: dict | None) -> str:
 
 def _skill(curve: list[dict]) -> str:
     """σ_BRDF's skill over the trivial predictor at its last budget, where the rounds measured it."""
-    last = next((p for p in reversed(curve) if finite(p["test"].get("skill_l_brdf"))), None)
+    last = next((p for p in reversed(curve) if is_number(p["test"].get("skill_l_brdf"))), None)
     if last is None:
         return ""
     angular = last["test"].get("skill_angular_deg")
     return (f" Against the trivial predictor, σ_BRDF's skill at {fmt(last['budget'])}% is "
             f"{fmt(last['test']['skill_l_brdf'], 3)} on L_BRDF"
-            + (f" and {fmt(angular, 3)} on the angular error" if finite(angular) else "")
+            + (f" and {fmt(angular, 3)} on the angular error" if is_number(angular) else "")
             + " (1 − metric / trivial; above 0 beats it).")
 
 
 def render_html(data: dict[str, Any], figure: str | None) -> str:
     """experiment_report.html of `assemble`'s data (`figure`: the curves' data URI, or None)."""
-    return render("experiment_report.html", d=data, figure=figure, labels=LABELS, judged=JUDGED,
+    return render_template("experiment_report.html", d=data, figure=figure, labels=LABELS, judged=JUDGED,
                   groups={"accuracy": ACCURACY, "trivial": TRIVIAL, "uncertainty": UNCERTAINTY})
 
 

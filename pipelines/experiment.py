@@ -47,12 +47,12 @@ from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
 from pipelines.campaigns import (DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign,
                                  is_finished)
-from pipelines.comparison import METHOD, Unit, write_report
+from pipelines.comparison import Unit, write_report
 from pipelines.importing import import_measurements, import_scans
 from pipelines.rounds import run as run_rounds
 from pipelines.simulate_lab import simulate_lab
 from umat_al.errors import BadManifest, UmatError
-from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES, get_strategy
+from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES, check_campaign_strategy
 
 Log = Callable[[str], None]
 BASELINE = "random"
@@ -168,7 +168,7 @@ def _check(config: ExperimentConfig) -> None:
     if len(set(config.strategies)) != len(config.strategies):
         raise UmatError(f"--strategies {','.join(config.strategies)}: a strategy is named twice")
     for name in config.strategies:
-        get_strategy(name)  # UnknownStrategy lists the known ones
+        check_campaign_strategy(name)  # UnknownStrategy lists the known ones
     check_budgets(config.budgets)
     check_seeds(list(config.seeds) if config.seeds is not None else [config.seed])
     try:  # the name makes its campaigns' names and folders, and the default ./experiment-NAME.db

@@ -8,7 +8,7 @@
   transaction writes Round.metrics and moves the round to scoring.
 - `score`: σ of every unlabelled pool scan, committed `score_batch` scans at a time; scans
   already scored for the round are skipped.
-- `pick` / `cold_start`: the picks, their thumbnails (and, where the round has a model and
+- `pick`: the picks (the cold start's too), their thumbnails (and, where the round has a model and
   Mitsuba is installed, their rendered previews), and one transaction with every Selection row
   and the move to awaiting_labels.
 
@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -36,15 +37,21 @@ from sqlalchemy import delete, select
 from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines.campaigns import Pool, pool, target_count
-from pipelines.evaluation import finite, store_value, test_metrics, train_curve, uncertainty
+from pipelines.evaluation import calibrate, pool_means, test_metrics, uncertainty
+from pipelines.formatting import json_safe
 from pipelines.lease import Lease
 from pipelines.map_columns import score_columns, score_sigmas
 from pipelines.previews import render_previews
 from pipelines.recipe import round_training, setting
+from pipelines.round_metrics import headline, store_value, train_curve, trivial_warning, untested_warning
 from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, preview_path, round_dir,
                                  thumb_path, thumbnail)
+from umat_al import checkpoint
+from umat_al.checkpoint import CALIBRATION, write_json_atomic
+from umat_al.data import Pair
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
-from umat_al.strategies import Candidate, Pick, get_strategy, stratified_random
+from umat_al.strategies import Candidate, Pick, get_strategy
+from umat_al.train import train as run_training
 
 class NothingToTrain(UmatError):
     """A round needs a model, but the campaign has no labelled pool material to train it on."""
@@ -105,8 +112,6 @@ def _timings(rnd: Round, **values: float) -> dict[str, float]:
 
 def _train_set(step: Step, camp: Campaign, folder: Path) -> list:
     """The round's measured materials (umat_al.data.Pair of links), fixed at the round's first try."""
-    from umat_al.data import Pair
-
     frozen = folder / "train.json"
     with step.cat.session() as s:
         if frozen.is_file():
@@ -127,7 +132,6 @@ def _train_set(step: Step, camp: Campaign, folder: Path) -> list:
     pairs = [Pair(m.code, fam, link_scan(step.cat, sc, m.code, folder), link_measurement(step.cat, me, m.code, folder))
              for m, fam, sc, me in rows]
     if not frozen.is_file():
-        from umat_al.checkpoint import write_json_atomic
         write_json_atomic(frozen, {"codes": [m.code for m, *_ in rows]})
     return pairs
 
@@ -152,9 +156,6 @@ def _previous_checkpoint(step: Step, camp: Campaign) -> Checkpoint | None:
 
 def train(step: Step) -> str:
     """Train (or resume) the round's model; commit its Checkpoint row."""
-    from umat_al import checkpoint
-    from umat_al.train import train as run_training
-
     camp, rnd = _load(step)
     folder, run = round_dir(step.cat, camp.name, rnd.index) / "data", model_dir(step.cat, camp.name, rnd.index)
     pairs = _train_set(step, camp, folder)
@@ -207,8 +208,6 @@ def train(step: Step) -> str:
 
 def load_model(step: Step, rnd: Round):
     """The round's trained generator, checked against the Checkpoint row's hash (BadCheckpoint)."""
-    from umat_al import checkpoint
-
     with step.cat.session() as s:
         ck = s.get(Checkpoint, rnd.checkpoint_id)
     model = checkpoint.load_generator(ck.path)
@@ -242,9 +241,6 @@ def evaluate(step: Step) -> str:
     the validation carve-out (also written to the model's folder for `umat-al predict`); state ->
     scoring.  The message ends in a `warning:` line when there was no test material or the model
     does not beat the trivial predictor."""
-    from pipelines.evaluation import calibrate, headline, pool_means, trivial_warning, untested_warning
-    from umat_al.checkpoint import CALIBRATION, write_json_atomic
-
     camp, rnd = _load(step)
     try:
         model = load_model(step, rnd)
@@ -270,8 +266,8 @@ def evaluate(step: Step) -> str:
                pixels=step.setting(camp, "score_pixels"))  # σ_BRDF scalar for ρ(σ, L_BRDF)
     metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
     metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
-    write_json_atomic(Path(ck.path) / CALIBRATION, finite(metrics["calibration"]))
-    metrics = finite({"n_train": len(codes), "budget": rnd.budget, **metrics,
+    write_json_atomic(Path(ck.path) / CALIBRATION, json_safe(metrics["calibration"]))
+    metrics = json_safe({"n_train": len(codes), "budget": rnd.budget, **metrics,
                       "train_curve": train_curve(Path(ck.path)),
                       "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
                                 "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}})
@@ -403,7 +399,8 @@ def _k(p: Pool, budget: float) -> int:
 
 
 def pick(step: Step, *, budget: float) -> str:
-    """Pick enough materials to reach `budget` by the round's strategy; one transaction."""
+    """Pick enough materials to reach `budget` by the round's strategy; one transaction.  The cold
+    start (round 0 with too few labels, no model) picks the same way, from unscored candidates."""
     camp, rnd = _load(step)
     t0 = time.perf_counter()
     with step.cat.session() as s:
@@ -411,23 +408,10 @@ def pick(step: Step, *, budget: float) -> str:
             raise UmatError(f"round {rnd.index} already has selections but is still 'selecting'")
         p = pool(s, camp)
         table, best = _candidates(s, rnd, p)
-    picks = get_strategy(rnd.strategy, seed=camp.seed + rnd.index,
-                         params=step.setting(camp, "strategy_params")).select(table, _k(p, budget))
+    sizes = Counter(p.family.values())
+    params = step.setting(camp, "strategy_params") if rnd.strategy == camp.strategy else None
+    strategy = get_strategy(rnd.strategy, seed=camp.seed + rnd.index, params=params)
+    picks = strategy.select(table, _k(p, budget), measured=p.labeled_by_family(), family_sizes=sizes)
     _thumbnails(step, camp, rnd, picks, {code: sc.map_sha256 for code, sc in best.items()})
-    return _commit_picks(step, rnd, picks, t0, f"{rnd.strategy}, to reach {budget:g}%")
-
-
-def cold_start(step: Step, *, budget: float) -> str:
-    """The first request of a campaign with too few labels: seeded random, stratified by family."""
-    camp, rnd = _load(step)
-    t0 = time.perf_counter()
-    with step.cat.session() as s:
-        p = pool(s, camp)
-        cands = sorted(p.candidates(), key=lambda mid: p.code[mid])
-    table = [Candidate(p.code[mid], p.family[mid]) for mid in cands]
-    sizes: dict[str, int] = {}
-    for fam in p.family.values():
-        sizes[fam] = sizes.get(fam, 0) + 1
-    picks = stratified_random(table, _k(p, budget), seed=camp.seed, have=p.labeled_by_family(), sizes=sizes)
-    _thumbnails(step, camp, rnd, picks, {})
-    return _commit_picks(step, rnd, picks, t0, f"cold start to reach {budget:g}%")
+    what = f"{rnd.strategy}, to reach" if strategy.uses_model else "cold start to reach"
+    return _commit_picks(step, rnd, picks, t0, f"{what} {budget:g}%")

@@ -15,6 +15,8 @@ from collections.abc import Mapping, Sequence
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from pipelines.formatting import is_number
+
 #: Metrics on the test split, in the order the reports show them: key -> (label, lower_is_better).
 METRICS: dict[str, tuple[str, bool]] = {
     "l_brdf": ("L_BRDF (Eq. 3)", True),
@@ -62,10 +64,6 @@ def png_uri(data: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
-def _finite(v: object) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(float(v))
-
-
 def budget_curves(series: Mapping[str, Sequence[Mapping]], *, metrics: Sequence[str] = tuple(METRICS),
                   highlight: str | None = None, marker_budget: float | None = None) -> str:
     """Small multiples: each test metric against budget (%), one line per series (strategy).
@@ -73,7 +71,7 @@ def budget_curves(series: Mapping[str, Sequence[Mapping]], *, metrics: Sequence[
     series: name -> [{"budget": pct, "n_train": int, "test": {metric: value}}] in budget order.
     """
     shown = [m for m in metrics
-             if any(_finite(p.get("test", {}).get(m)) for pts in series.values() for p in pts)]
+             if any(is_number(p.get("test", {}).get(m)) for pts in series.values() for p in pts)]
     cols = 3 if len(shown) > 4 else max(1, min(2, len(shown)))
     rows = max(1, math.ceil(len(shown) / cols))
     height = 2.9 * rows + 0.5
@@ -84,8 +82,8 @@ def budget_curves(series: Mapping[str, Sequence[Mapping]], *, metrics: Sequence[
     for ax, m in zip(axes, shown):
         label, lower = METRICS.get(m, (m, True))
         for i, (name, pts) in enumerate(series.items()):
-            xs = [p["budget"] for p in pts if _finite(p.get("test", {}).get(m))]
-            ys = [p["test"][m] for p in pts if _finite(p.get("test", {}).get(m))]
+            xs = [p["budget"] for p in pts if is_number(p.get("test", {}).get(m))]
+            ys = [p["test"][m] for p in pts if is_number(p.get("test", {}).get(m))]
             bold = highlight is None or name == highlight
             ax.plot(xs, ys, marker="o", ms=4 if bold else 3, lw=2.2 if bold else 1.2,
                     alpha=1.0 if bold else 0.75, color=strategy_color(i), label=name,
@@ -122,8 +120,8 @@ def sigma_vs_error(points: Sequence[Mapping], *, r: float | None, sparsification
 def _scatter_sigma_error(ax, points: Sequence[Mapping], *, r: float | None) -> None:
     families = sorted({p["family"] for p in points})
     for fam in families:
-        pts = [p for p in points if p["family"] == fam and _finite(p.get("sigma_brdf"))
-               and _finite(p.get("l_brdf"))]
+        pts = [p for p in points if p["family"] == fam and is_number(p.get("sigma_brdf"))
+               and is_number(p.get("l_brdf"))]
         ax.scatter([p["sigma_brdf"] for p in pts], [p["l_brdf"] for p in pts], s=22,
                    color=family_color(fam, families), label=fam, edgecolors="white", linewidths=0.4)
     title = "test materials: uncertainty against error"
@@ -147,8 +145,8 @@ def _sparsification(ax, curves: Mapping, *, ause: float | None, ause_random: flo
     ax.plot(x, curves["oracle"], color="#333", lw=1.4, ls="--", label="oracle: removing the largest error first")
     ax.axhline(curves["oracle"][0], color="#999", lw=1.2, ls=":", label="random order (expected)")
     title = "sparsification"
-    if _finite(ause):
-        title += f": AUSE {ause:.3g}" + (f" (random {ause_random:.3g})" if _finite(ause_random) else "")
+    if is_number(ause):
+        title += f": AUSE {ause:.3g}" + (f" (random {ause_random:.3g})" if is_number(ause_random) else "")
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("test materials removed (%)", fontsize=9)
     ax.set_ylabel("mean L_BRDF of the rest", fontsize=9)
@@ -168,7 +166,7 @@ def reliability(test: Sequence[Mapping], validation: Sequence[Mapping], curve: M
     ax.plot(curve["sigma"], curve["expected"], color=_PALETTE[0], lw=2, label="expected L_BRDF")
     for pts, style in ((validation, dict(marker="s", color="#333", label="validation (fitted on)")),
                        (test, dict(marker="o", color=_PALETTE[1], label="test materials"))):
-        pts = [p for p in pts if _finite(p.get("sigma_brdf")) and _finite(p.get("l_brdf"))]
+        pts = [p for p in pts if is_number(p.get("sigma_brdf")) and is_number(p.get("l_brdf"))]
         ax.scatter([p["sigma_brdf"] for p in pts], [p["l_brdf"] for p in pts], s=20, edgecolors="white",
                    linewidths=0.4, **style)
     for b in bins:
@@ -194,12 +192,12 @@ def family_bars(rows: Sequence[Mapping]) -> str:
     names = [r["family"] for r in rows]
     ys = list(range(len(rows)))[::-1]  # first family on top
     for ax, (key, label) in zip(axes, panels):
-        vals = [float(r[key]) if _finite(r.get(key)) else math.nan for r in rows]
+        vals = [float(r[key]) if is_number(r.get(key)) else math.nan for r in rows]
         base = 0.0
-        if key == "sigma_brdf" and any(_finite(v) for v in vals):
+        if key == "sigma_brdf" and any(is_number(v) for v in vals):
             # log σ is negative: bars grow from just left of the lowest family, so differences show
-            lo = min(v for v in vals if _finite(v))
-            hi = max(v for v in vals if _finite(v))
+            lo = min(v for v in vals if is_number(v))
+            hi = max(v for v in vals if is_number(v))
             base = lo - (0.15 * (hi - lo) if hi > lo else 0.5)
             ax.set_xlim(base, hi + (0.05 * (hi - lo) if hi > lo else 0.1))
         ax.barh(ys, [v - base for v in vals], left=base, height=0.7,
@@ -243,13 +241,13 @@ def embedding_map(points: Sequence[Mapping], *, method: str = "pca") -> str:
 
 def training_curve(curve: Sequence[Mapping]) -> str:
     """Every loss recorded in the training curve against the step."""
-    keys = sorted({k for row in curve for k, v in row.items() if k != "step" and _finite(v)})
+    keys = sorted({k for row in curve for k, v in row.items() if k != "step" and is_number(v)})
     fig = _figure(8.0, 3.4)
     ax = fig.subplots()
     for i, k in enumerate(keys):
-        pts = [(row["step"], row[k]) for row in curve if _finite(row.get(k))]
+        pts = [(row["step"], row[k]) for row in curve if is_number(row.get(k))]
         ax.plot([s for s, _ in pts], [v for _, v in pts], lw=1.4, color=strategy_color(i), label=k)
-    values = [row[k] for row in curve for k in keys if _finite(row.get(k))]
+    values = [row[k] for row in curve for k in keys if is_number(row.get(k))]
     if values and min(values) > 0:
         ax.set_yscale("log")  # the terms differ by orders of magnitude
     ax.set_xlabel("training step", fontsize=9)

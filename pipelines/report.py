@@ -18,7 +18,6 @@ campaign, the summary says why.
 
 from __future__ import annotations
 
-import json
 import math
 import statistics
 from collections import defaultdict
@@ -26,75 +25,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from sqlalchemy import func, select
 
 from catalog.db import Catalog, shown
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from catalog.names import safe_child
 from pipelines import plots
-from pipelines.campaigns import COLD_START, get_campaign, next_budget, pool
-from pipelines.evaluation import FIRST_TEST_AT, SKILL_NAMES, TRIVIAL_NAMES, behind_trivial, round_calibration
+from pipelines.campaigns import get_campaign, is_cold_start, next_budget, pool
+from pipelines.formatting import dump_json, fmt, fmt_pct_change, pct_change, render_template
+from pipelines.round_metrics import FIRST_TEST_AT, behind_trivial, round_calibration
 from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
 from umat_al.maps import MAPS
-
-TEMPLATES = Path(__file__).parent / "templates"
-
+from umat_al.metric_names import SKILL_LABELS, TRIVIAL_KEYS
 
 class ReportUnavailable(UmatError):
     """There is no round (with metrics) to report on for the campaign/round asked for."""
-
-
-# --- formatting (one place, so the HTML and the tests agree) -----------------------------------
-
-def fmt(value: Any, digits: int = 4) -> str:
-    """A number as the reports print it: 4 significant digits; '—' for missing or non-finite."""
-    if isinstance(value, bool) or value is None:
-        return "—"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float) and math.isfinite(value):
-        return f"{value:.{digits}g}"
-    return "—"
-
-
-def pct_change(new: float | None, old: float | None) -> float | None:
-    if new is None or old is None or not (math.isfinite(new) and math.isfinite(old)) or old == 0:
-        return None
-    return (new - old) / abs(old)
-
-
-def fmt_pct_change(change: float | None) -> str:
-    if change is None:
-        return "—"
-    pct = change * 100
-    text = f"{pct:+.1f}%" if abs(pct) < 1 else f"{pct:+.0f}%"  # never a bare "−0%"
-    return text.replace("-", "−")
-
-
-# --- rendering ---------------------------------------------------------------------------------
-
-def fmt_when(iso: str | None) -> str:
-    """An ISO timestamp as a lab manager reads it: "2026-12-12 13:00 UTC" (the JSON keeps ISO)."""
-    if not iso:
-        return "—"
-    from datetime import datetime, timezone
-
-    t = datetime.fromisoformat(iso)
-    t = t.astimezone(timezone.utc) if t.tzinfo else t.replace(tzinfo=timezone.utc)
-    return f"{t:%Y-%m-%d %H:%M} UTC"
-
-
-def render(template: str, **context: Any) -> str:
-    env = Environment(loader=FileSystemLoader(TEMPLATES), autoescape=True, undefined=StrictUndefined,
-                      trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
-    env.filters["num"] = fmt
-    env.filters["change"] = fmt_pct_change
-    env.filters["when"] = fmt_when
-    return env.get_template(template).render(**context)
 
 
 # --- finding a round ---------------------------------------------------------------------------
@@ -240,7 +188,7 @@ def _summary(d: dict) -> str:
     parts.append(lb)
     if test.get("angular_deg") is not None:
         parts.append(f"normals off by {fmt(test.get('angular_deg'), 3)}° on average")
-    skills = {label: test.get(f"skill_{k}") for k, label in SKILL_NAMES.items()}
+    skills = {label: test.get(f"skill_{k}") for k, label in SKILL_LABELS.items()}
     if any(v is not None for v in skills.values()):
         parts.append("skill over the trivial predictor "
                      + " and ".join(f"{fmt(v, 3)} on {label}" for label, v in skills.items()))
@@ -303,7 +251,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             "previous": None,
             "by_family": _by_family(list(metrics.get("per_material") or [])),
             "history": _history(s, camp.id),
-            "cold_start": rnd.strategy == COLD_START,
+            "cold_start": is_cold_start(rnd),
             "next_budget": next_budget(camp, rnd),
             "picks": picks,
             "previews": _previews(rnd, picks),
@@ -371,26 +319,10 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
     data = round_report_data(cat, round_id)
     folder = round_dir(cat, data["campaign"]["name"], data["round"]["index"])
     picks = data["picks"]
-    html = render("round_report.html", d=data, maps=MAPS, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
+    html = render_template("round_report.html", d=data, maps=MAPS, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
                   previews=_images(folder, picks, "preview"),
-                  metric_labels=plots.METRICS, trivial_names=TRIVIAL_NAMES, skill_names=SKILL_NAMES)
+                  metric_labels=plots.METRICS, trivial_names=TRIVIAL_KEYS, skill_names=SKILL_LABELS)
     folder.mkdir(parents=True, exist_ok=True)
     atomic_bytes(folder / "report.json", dump_json(data), fsync=True)
     atomic_bytes(folder / "report.html", html.encode(), fsync=True)
     return folder / "report.html"
-
-
-def _clean(o: Any) -> Any:
-    """NaN/Inf become null (JSON has no NaN); containers are walked."""
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
-
-def dump_json(data: Any) -> bytes:
-    """The reports' JSON: strict (no NaN), UTF-8, indented, newline-terminated."""
-    return (json.dumps(_clean(data), indent=2, ensure_ascii=False, allow_nan=False) + "\n").encode()

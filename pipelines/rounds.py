@@ -38,14 +38,16 @@ from sqlalchemy import select, update
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines import jobs, lease as leases, stopping
-from pipelines.campaigns import (COLD_START, current_round, get_campaign, is_final, is_finished, next_budget, pool,
+from pipelines.campaigns import (current_round, get_campaign, is_cold_start, is_final, is_finished, next_budget, pool,
                                  stop_of, stop_rule, target_count)
+from pipelines.formatting import json_safe
 from pipelines.recipe import setting
 from pipelines.report import write_round_report
+from pipelines.round_metrics import round_calibration
 from pipelines.workspace import round_dir, thumb_path
-from pipelines.evaluation import finite, round_calibration
 from umat_al.calibration import expected_error
 from umat_al.errors import UmatError
+from umat_al.strategies import COLD_START
 
 #: A run takes a handful of steps per round; far more means a step that does not advance.
 MAX_STEPS = 100
@@ -161,7 +163,7 @@ def _judge(cat: Catalog, step: jobs.Step) -> str:
     with cat.transaction(actor=step.actor) as tx:
         step.lease.fence(tx.session)
         r = tx.session.get(Round, step.round_id)
-        r.metrics = {**(r.metrics or {}), "stop": finite(verdict.as_dict())}
+        r.metrics = {**(r.metrics or {}), "stop": json_safe(verdict.as_dict())}
         if verdict.stop:
             r.state, r.finished_at = "done", datetime.now(timezone.utc)
             tx.event("campaign.stop", step.campaign, round=r.index, budget=r.budget, rule=verdict.rule,
@@ -248,9 +250,7 @@ def _advance(cat: Catalog, step: jobs.Step, camp: Campaign, rnd: Round, result: 
     if rnd.state == "scoring":
         return _timed(jobs.score(step, final=is_final(camp, rnd)), t0)
     if rnd.state == "selecting":
-        if rnd.strategy == COLD_START:
-            return jobs.cold_start(step, budget=rnd.budget)
-        if setting(camp, "stopping") and "stop" not in (rnd.metrics or {}):
+        if setting(camp, "stopping") and not is_cold_start(rnd) and "stop" not in (rnd.metrics or {}):
             return _judge(cat, step)
         return jobs.pick(step, budget=next_budget(camp, rnd))
     if rnd.state == "awaiting_labels":

@@ -10,20 +10,17 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.formatting import is_number
+
 BOOTSTRAP = 2000
 #: Two-sided 95% quantiles of Student's t by degrees of freedom (beyond 30: 1.96 + 2.4/df, within 0.002).
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
          2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
 
 
-def finite(v: Any) -> bool:
-    """Whether `v` is a real, finite number (not None, not a bool, not NaN/Inf)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
-
-
 def over_seeds(by_seed: dict[str, Any]) -> dict[str, Any]:
     """A metric's values seed by seed -> mean, sd (n − 1), min, max, n; the non-finite ones left out."""
-    kept = {seed: float(v) for seed, v in by_seed.items() if finite(v)}
+    kept = {seed: float(v) for seed, v in by_seed.items() if is_number(v)}
     a = np.array(list(kept.values()), dtype=np.float64)
     if not len(a):
         return {"mean": None, "sd": None, "min": None, "max": None, "n": 0, "by_seed": {}}
@@ -69,7 +66,7 @@ def paired_differences(mine: dict | None, theirs: dict | None, metric: str) -> n
     """Per-material differences mine − theirs of `metric`, over the materials both have."""
     codes = sorted(set(mine or {}) & set(theirs or {}))
     d = np.array([mine[c][metric] - theirs[c][metric] for c in codes
-                  if finite(mine[c].get(metric)) and finite(theirs[c].get(metric))], dtype=np.float64)
+                  if is_number(mine[c].get(metric)) and is_number(theirs[c].get(metric))], dtype=np.float64)
     return d[np.isfinite(d)]
 
 
@@ -88,7 +85,7 @@ def match_share(curve: list[tuple[float, float]], target: float, *, lower: bool 
     """The smallest budget at which `curve` (budget, value) first reaches `target`, linearly
     interpolated between its points; None when it never does."""
     prev = None
-    for budget, value in sorted((b, v) for b, v in curve if finite(v)):
+    for budget, value in sorted((b, v) for b, v in curve if is_number(v)):
         if (value <= target) if lower else (value >= target):
             if prev is None:
                 return float(budget)

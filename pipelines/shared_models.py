@@ -33,7 +33,7 @@ from sqlalchemy import select
 from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Event, Material, Round, Selection
 from pipelines import lease as leases
-from pipelines.campaigns import COLD_START, next_budget, pool, target_count
+from pipelines.campaigns import is_cold_start, next_budget, pool, target_count
 from pipelines.workspace import model_dir, round_dir
 from umat_al.checkpoint import CHECKPOINTS
 from umat_al.checkpoint import find as find_checkpoint
@@ -85,7 +85,7 @@ def _cold_start_picks(s, camp: Campaign, siblings: list[str]) -> frozenset[str] 
     """The campaign's cold-start pick: its own once made, else a sibling's (the same seeded pick)."""
     for c in [camp, *(s.scalar(select(Campaign).where(Campaign.name == n)) for n in siblings)]:
         first = s.scalar(select(Round).where(Round.campaign_id == c.id, Round.index == 0)) if c is not None else None
-        if first is not None and first.strategy == COLD_START and first.budget == min(camp.budgets) \
+        if first is not None and is_cold_start(first) and first.budget == min(camp.budgets) \
                 and (c is camp or _same_recipe(camp, c)):
             return _picks(s, c.id, 0) or None
     return None
@@ -102,7 +102,7 @@ def _planned(s, camp: Campaign, siblings: list[str]) -> dict[int, tuple[float, f
     rounds = {r.index: r for r in s.scalars(select(Round).where(Round.campaign_id == camp.id))}
     p = pool(s, camp)
     budgets = sorted(camp.budgets)
-    cold = rounds[0].strategy == COLD_START if 0 in rounds else len(p.labeled) < target_count(budgets[0], p.size)
+    cold = is_cold_start(rounds[0]) if 0 in rounds else len(p.labeled) < target_count(budgets[0], p.size)
     plan: dict[int, tuple[float, frozenset[str] | None]] = {}
     if cold:
         plan[1] = (budgets[0], _cold_start_picks(s, camp, siblings))

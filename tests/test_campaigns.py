@@ -77,6 +77,9 @@ def test_unknown_strategy_lists_the_known_ones(catalog):
     assert n_campaigns(catalog) == 0
     with pytest.raises(UnknownStrategy):
         create_campaign(catalog, "lab", strategy="nope")
+    with pytest.raises(UnknownStrategy, match="round 0's pick"):
+        create_campaign(catalog, "lab", strategy="cold_start")
+    assert n_campaigns(catalog) == 0
 
 
 @pytest.mark.parametrize("args, message", [

@@ -1,6 +1,7 @@
 """The direction of imports (DESIGN.md): no circles, even behind imports inside functions."""
 
 import ast
+import graphlib
 from pathlib import Path
 
 import pytest
@@ -27,11 +28,24 @@ def module_graph() -> dict[str, set[str]]:
     return {name: {m for m in imports(path) if m in modules and m != name} for name, path in modules.items()}
 
 
+def circle(graph: dict[str, set[str]]) -> list[str]:
+    """One circle of imports in `graph` (a list of modules, the first repeated last), or []."""
+    # A package importing its own submodules (the CLI registering its commands) is not a circle.
+    deps = {a: {b for b in bs if not b.startswith(a + ".")} for a, bs in graph.items()}
+    try:
+        graphlib.TopologicalSorter(deps).prepare()
+    except graphlib.CycleError as e:
+        return list(e.args[1])
+    return []
+
+
 def test_no_module_imports_one_that_imports_it_back():
-    graph = module_graph()
-    circles = sorted(f"{a} <-> {b}" for a, deps in graph.items() for b in deps if a < b and a in graph.get(b, ())
-                     and not b.startswith(a + "."))  # a package registering its own submodules (the CLI)
-    assert circles == []
+    assert circle(module_graph()) == []
+
+
+def test_a_circle_of_three_modules_is_found():
+    found = circle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "cli": {"cli.sub"}, "cli.sub": {"cli"}})
+    assert set(found) == {"a", "b", "c"} and found[0] == found[-1]
 
 
 @pytest.mark.parametrize("low, high", [("catalog", "pipelines"), ("catalog", "umat_al"), ("umat_al", "catalog"),

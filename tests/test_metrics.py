@@ -11,7 +11,8 @@ import torch
 import torch.nn.functional as F
 
 from umat_al.errors import BadMaps
-from umat_al.metrics import (ARTIFACT_THRESHOLDS, QUALITY_KEYS, TABLE2_KEYS, angular_error_deg, artifacts,
+from umat_al.metric_names import TABLE2_KEYS
+from umat_al.metrics import (ARTIFACT_THRESHOLDS, QUALITY_KEYS, angular_error_deg, artifacts,
                              box_filter, box_side, homogeneity, l1, l_brdf, mutual_information, pearson, ranks,
                              sigma_brdf_quality, skill, sparsification, spearman, stack_means, table2, topk_capture,
                              trivial_maps)

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from umat_al.cli import app
-from umat_al.metrics import TABLE2_KEYS
+from umat_al.metric_names import TABLE2_KEYS
 
 pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 
@@ -125,16 +125,17 @@ def test_evaluate_held_out_json(run, library):
     r = cli("evaluate", library, "--model", run, "--samples", "3", "--json")
     assert r.exit_code == 0, r.output
     report = json.loads(r.output)
-    assert report["n"] == 14 and set(report["metrics"]) == set(TABLE2_KEYS)
-    assert 0.0 <= report["artifact_rate"] <= 1.0
-    assert -1.0 <= report["pearson_sigma_lbrdf"] <= 1.0
+    test = report["test"]
+    assert report["n"] == 14 and set(TABLE2_KEYS) <= set(test)
+    assert 0.0 <= test["artifact_rate"] <= 1.0
+    assert -1.0 <= test["pearson_sigma_lbrdf"] <= 1.0
     held = json.loads((run / "heldout.json").read_text())["held_out"]
     assert [row["code"] for row in report["per_material"]] == held
     r = cli("evaluate", library, "--model", run, "--samples", "2")
     assert r.exit_code == 0 and "Pearson" in r.output and "l_brdf" in r.output
     for words in ("trivial predictor", "skill", "Spearman", "AUSE of a random ranking", "top-4 capture"):
         assert words in r.output, words
-    behind = [k for k, v in report["skill"].items() if v <= 0]
+    behind = [k for k in ("l_brdf", "angular_deg") if test[f"skill_{k}"] <= 0]
     assert ("does not beat the trivial predictor" in r.output) == bool(behind)
 
 
@@ -153,8 +154,8 @@ def test_evaluate_measures_the_trivial_predictor_and_sigma_against_error(run, li
     record = json.loads((run / "heldout.json").read_text())
     stacks = [mapio.read_maps(by_code[c].maps).to_array() for c in record["train"]]
     rough, spec = (float(np.mean([m[ch].mean() for m in stacks])) for ch in (3, 4))
-    assert (report["trivial"]["roughness"], report["trivial"]["specular"]) == (pytest.approx(rough),
-                                                                                 pytest.approx(spec))
+    assert (report["trivial_levels"]["roughness"], report["trivial_levels"]["specular"]) == (pytest.approx(rough),
+                                                                                               pytest.approx(spec))
     flat = []
     for row in report["per_material"]:
         gt = mapio.read_maps(by_code[row["code"]].maps).to_array()
@@ -163,14 +164,15 @@ def test_evaluate_measures_the_trivial_predictor_and_sigma_against_error(run, li
         flat.append(table2(torch.from_numpy(gt), torch.from_numpy(constant)))
         assert row["trivial_l_brdf"] == pytest.approx(flat[-1]["l_brdf"], rel=1e-4)
         assert row["trivial_angular_deg"] == pytest.approx(flat[-1]["angular_deg"], rel=1e-4)
-    trivial = report["trivial"]["metrics"]
-    assert trivial["l_brdf"] == pytest.approx(np.mean([f["l_brdf"] for f in flat]), rel=1e-4)
-    assert trivial["rough_rho"] == 0.0  # a constant explains none of the truth's variation
+    test = report["test"]
+    assert test["trivial_l_brdf"] == pytest.approx(np.mean([f["l_brdf"] for f in flat]), rel=1e-4)
+    assert test["trivial_rough_l1"] == pytest.approx(np.mean([f["rough_l1"] for f in flat]), rel=1e-4)
+    assert "trivial_rough_rho" not in test  # a constant map has no correlation to report
     for key in ("l_brdf", "angular_deg"):
-        assert report["skill"][key] == pytest.approx(1 - report["metrics"][key] / trivial[key])
-    assert set(QUALITY_KEYS) <= set(report) and report["topk_k"] == 4  # round(14 / 4)
-    assert -1 <= report["spearman_sigma_lbrdf"] <= 1 and 0 <= report["topk_capture"] <= 1
-    assert report["ause_random"] >= 0
+        assert test[f"skill_{key}"] == pytest.approx(1 - test[key] / test[f"trivial_{key}"])
+    assert set(QUALITY_KEYS) <= set(test) and test["topk_k"] == 4  # round(14 / 4)
+    assert -1 <= test["spearman_sigma_lbrdf"] <= 1 and 0 <= test["topk_capture"] <= 1
+    assert test["ause_random"] >= 0
     curves = report["sparsification"]
     assert len(curves["fraction"]) == len(curves["sigma"]) == len(curves["oracle"]) == 20
     errors = [row["l_brdf"] for row in report["per_material"]]
@@ -220,7 +222,7 @@ def test_evaluate_on_a_library_without_the_training_materials(run, library, tmp_
     assert "trivial predictor: n/a" in r.output and "does not beat" not in r.output
     report = json.loads(cli("evaluate", tmp_path, "--model", run, "--codes-file", codes, "--samples", "2",
                             "--json").output)
-    assert report["n"] == 2 and report["trivial"]["roughness"] is None
-    assert report["skill"] == {"l_brdf": None, "angular_deg": None}
+    assert report["n"] == 2 and report["trivial_levels"]["roughness"] is None
+    assert report["test"]["skill_l_brdf"] is None and report["test"]["skill_angular_deg"] is None
     assert all(row["trivial_l_brdf"] is None for row in report["per_material"])
-    assert report["topk_k"] == 1 and abs(report["spearman_sigma_lbrdf"]) == pytest.approx(1.0)  # two materials
+    assert report["test"]["topk_k"] == 1 and abs(report["test"]["spearman_sigma_lbrdf"]) == pytest.approx(1.0)  # two materials

@@ -19,8 +19,8 @@ from catalog.db import Catalog
 from catalog.models import (Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score,
                             Selection)
 from pipelines.campaigns import UnknownCampaign
-from pipelines.report import (ReportUnavailable, find_round, fmt_pct_change, fmt_when, pct_change,
-                              write_round_report)
+from pipelines.formatting import fmt_pct_change, fmt_when, pct_change
+from pipelines.report import ReportUnavailable, find_round, write_round_report
 from pipelines.workspace import round_dir
 from umat_al.cli import app
 

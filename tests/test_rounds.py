@@ -254,7 +254,7 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
     import numpy as np
     import torch
 
-    from pipelines.evaluation import behind_trivial
+    from pipelines.round_metrics import behind_trivial
     from umat_al import mapio
     from umat_al.metrics import QUALITY_KEYS, table2, trivial_maps
 
@@ -344,7 +344,7 @@ def test_a_round_calibrates_sigma_on_its_validation_materials(tmp_path, library,
                                            ({"skill_l_brdf": 0.1, "skill_angular_deg": 0.0}, ["angular error"]),
                                            ({"skill_l_brdf": None}, []), ({}, [])])
 def test_the_warning_names_each_metric_behind_the_trivial_predictor(skills, named):
-    from pipelines.evaluation import behind_trivial, trivial_warning
+    from pipelines.round_metrics import behind_trivial, trivial_warning
 
     assert list(behind_trivial(skills)) == named
     warning = trivial_warning(skills, who="round 3's model")

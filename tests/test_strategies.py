@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from umat_al.errors import UmatError, UnknownStrategy
-from umat_al.strategies import (STRATEGIES, Candidate, get_strategy, ordinal, strategy_parameters,
-                                stratified_random)
+from umat_al.strategies import (COLD_START, STRATEGIES, Candidate, check_campaign_strategy, get_strategy, ordinal,
+                                strategy_parameters, stratified_random)
 
 
 def cand(code, family="satin", brdf=-3.0, normals=0.1, rough=0.1, spec=0.1):
@@ -162,6 +162,28 @@ def test_stratified_random_spreads_over_families_and_counts_measured():
     assert all("cold start" in p.reason for p in later)
     with pytest.raises(UmatError):
         stratified_random(table, 21, seed=0)
+
+
+def test_the_cold_start_is_a_strategy_that_spreads_unscored_picks_over_families():
+    table = [Candidate(f"{f[:2]}{i}", f) for f in ("satin", "jersey", "rib") for i in range(6)]
+    cold = get_strategy(COLD_START, seed=3)
+    assert not cold.uses_model and all(STRATEGIES[name].uses_model for name in STRATEGIES)
+    # The pool around the table: satin has 3 of its 9 measured already, so the first picks go elsewhere.
+    picks = cold.select(table, 4, measured={"satin": 3}, family_sizes={"satin": 9, "jersey": 6, "rib": 6})
+    assert picks == stratified_random(table, 4, seed=3, have={"satin": 3}, sizes={"satin": 9, "jersey": 6, "rib": 6})
+    assert Counter(p.family for p in picks) == {"jersey": 2, "rib": 2}
+    assert [p.code for p in cold.rank(table)] == [p.code for p in stratified_random(table, len(table), seed=3)]
+    with pytest.raises(UmatError, match="only 18 unmeasured"):
+        cold.select(table, 19)
+    # The other strategies take the same call and rank the table alone.
+    scored = [cand("A", "satin", brdf=-1.0), cand("B", "rib", brdf=-2.0)]
+    assert get_strategy("sigma_brdf").select(scored, 1, measured={"satin": 5}) == get_strategy("sigma_brdf").select(scored, 1)
+
+
+def test_a_campaign_cannot_rank_by_the_cold_start():
+    assert COLD_START not in STRATEGIES and check_campaign_strategy("random") == "random"
+    with pytest.raises(UnknownStrategy, match="round 0's pick"):
+        check_campaign_strategy(COLD_START)
 
 
 @pytest.mark.parametrize("n, text", [(1, "1st"), (2, "2nd"), (3, "3rd"), (4, "4th"), (11, "11th"),

@@ -27,10 +27,8 @@ FAST = dict(preset="tiny", batch=2, patch=32, log_every=2, ckpt_every=4, val_eve
 
 
 @pytest.fixture(scope="session")
-def library(tmp_path_factory) -> Path:
-    from umat_al.synth import write_library
-
-    return write_library(tmp_path_factory.mktemp("lib") / "lib", n=14, size=64, seed=0).parent
+def library(synth_library) -> Path:
+    return synth_library(n=14, size=64, seed=0)
 
 
 @pytest.fixture(scope="session")

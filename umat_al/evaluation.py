@@ -2,10 +2,11 @@
 
 `material_row` predicts one material (tiled, MC-Dropout σ on a pixel grid where `pixels` is
 given) and measures it against its measured maps: the Table-2 metrics under
-`umat_al.metrics.TABLE2_KEYS` (the names every output uses: `umat-al evaluate`, Round.metrics,
+`umat_al.metric_names.TABLE2_KEYS` (the names every output uses: `umat-al evaluate`, Round.metrics,
 report.json, the experiment), the trivial predictor's (flat normals, given roughness and
-specular) under trivial_*, the artifact flag and σ.  `evaluate_pairs` summarises rows for
-`umat-al evaluate`; `pipelines.evaluation` summarises the same rows for a round.
+specular) under trivial_*, the artifact flag and σ.  `summarise` turns rows into the one summary
+every output holds (`umat-al evaluate`'s "test", a round's Round.metrics["test"]);
+`evaluate_pairs` is `umat-al evaluate`, `pipelines.evaluation.test_metrics` a round's.
 `held_out_pairs` and `trivial_levels` read what a training run held out and trained on.
 """
 
@@ -23,8 +24,8 @@ from umat_al import io, mapio
 from umat_al.checkpoint import HELDOUT
 from umat_al.errors import UmatError
 from umat_al.infer import predict_tiled
-from umat_al.metrics import (SKILL_KEYS, TABLE2_KEYS, artifacts, sigma_brdf_quality, skill, stack_means, table2,
-                             trivial_maps)
+from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS, TRIVIAL_KEYS
+from umat_al.metrics import artifacts, sigma_brdf_quality, skill, stack_means, table2, trivial_maps
 
 def held_out_pairs(pairs: list, run_dir, *, codes_file=None) -> list:
     """The pairs a run may be evaluated on: its held-out codes (or those of `codes_file`)."""
@@ -67,9 +68,10 @@ def trivial_levels(pairs: list, run_dir) -> tuple[float, float] | None:
 
 def material_row(model: torch.nn.Module, code: str, family: str, scan_path, maps_path, *, samples: int,
                  tile: int, overlap: int, seed: int = 0, pixels: int | None = None,
-                 trivial: tuple[float, float] | None = None) -> dict[str, Any]:
+                 trivial: tuple[float, float] | None = None, embed_side: int | None = None) -> dict[str, Any]:
     """One material measured: code, family, TABLE2_KEYS, trivial_{TABLE2_KEYS} (None without
-    `trivial` = (roughness, specular)), artifact, sigma_brdf and sigma_{map} (None without σ)."""
+    `trivial` = (roughness, specular)), artifact, sigma_brdf and sigma_{map} (None without σ).
+    With `embed_side`, also "embedding": `embed_scan` of the scan already read."""
     scan = io.read_scan(scan_path)
     stack = mapio.read_maps(maps_path)
     mapio.check_same_size(scan, stack, source=f"{code} ({Path(scan_path).name}, {Path(maps_path).name})")
@@ -78,22 +80,52 @@ def material_row(model: torch.nn.Module, code: str, family: str, scan_path, maps
                          pixels=pixels or None)
     est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))  # the deterministic prediction
     flat = table2(gt, trivial_maps(gt, *trivial)) if trivial is not None else dict.fromkeys(TABLE2_KEYS)
-    return {"code": code, "family": family, **table2(gt, est), **{f"trivial_{k}": v for k, v in flat.items()},
-            "artifact": bool(artifacts(torch.from_numpy(np.ascontiguousarray(scan.rgb, dtype=np.float32)), est,
-                                       ppi=scan.ppi)["artifact"]),
-            "sigma_brdf": pred.sigma_brdf, **{f"sigma_{k}": v for k, v in (pred.sigma_means or {}).items()}}
+    row = {"code": code, "family": family, **table2(gt, est), **{f"trivial_{k}": v for k, v in flat.items()},
+           "artifact": bool(artifacts(torch.from_numpy(np.ascontiguousarray(scan.rgb, dtype=np.float32)), est,
+                                      ppi=scan.ppi)["artifact"]),
+           "sigma_brdf": pred.sigma_brdf, **{f"sigma_{k}": v for k, v in (pred.sigma_means or {}).items()}}
+    if embed_side is not None:
+        row["embedding"] = embed_scan(model, scan.rgb, side=embed_side)
+    return row
+
+
+def embed_scan(model: torch.nn.Module, rgb: np.ndarray, *, side: int) -> np.ndarray:
+    """Generator.embed of the centre crop of `side` of a (3,H,W) scan: the material's feature vector."""
+    h, w = rgb.shape[1:]
+    t, l = max(0, (h - side) // 2), max(0, (w - side) // 2)
+    crop = torch.from_numpy(np.ascontiguousarray(rgb[:, t:t + side, l:l + side], dtype=np.float32))[None]
+    with torch.inference_mode():
+        return model.embed(crop)[0].double().numpy()
+
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.nanmean(values)) if values else None
+
+
+def summarise(rows: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(summary, sparsification curves) of `material_row` rows: the means of TABLE2_KEYS, the
+    artifact rate, trivial_{TRIVIAL_KEYS} (None where the rows have no trivial predictor),
+    skill_{SKILL_LABELS} (1 − metric/trivial) and how well σ_BRDF tracks L_BRDF
+    (umat_al.metrics.sigma_brdf_quality: Pearson, Spearman, AUSE, top-k capture).  The one
+    summary of every output: `umat-al evaluate`'s "test", Round.metrics["test"]."""
+    summary: dict[str, Any] = {k: _mean([r[k] for r in rows]) for k in TABLE2_KEYS}
+    summary["artifact_rate"] = _mean([float(r["artifact"]) for r in rows])
+    summary.update({f"trivial_{k}": _mean([r[f"trivial_{k}"] for r in rows]) for k in TRIVIAL_KEYS})
+    summary.update({f"skill_{k}": skill(summary[k], summary[f"trivial_{k}"]) for k in SKILL_LABELS})
+    quality = sigma_brdf_quality(rows)
+    curves = quality.pop("sparsification")
+    return {**summary, **quality}, curves
 
 
 def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, tile: int = 512,
                    overlap: int = 64, seed: int = 0, trivial: tuple[float, float] | None = None,
                    progress: Callable[[int, int, dict], None] | None = None) -> dict:
-    """Table-2 metrics (means), artifact rate and how well σ_BRDF tracks L_BRDF over `pairs`
-    (umat_al.data.Pair; umat_al.metrics.sigma_brdf_quality: Pearson, Spearman, AUSE, top-k
-    capture; the curves under "sparsification").
+    """`umat-al evaluate`: `material_row` of every pair (umat_al.data.Pair) and their `summarise`.
 
-    With `trivial` = (roughness, specular) (`trivial_levels`), the trivial predictor is measured
-    on the same pairs: "trivial" holds its means, "skill" 1 − metric/trivial for SKILL_KEYS, and
-    each per-material row its trivial_* metrics; without it, those are None.
+    Returns {"n", "samples", "test": the summary, "trivial_levels": {"roughness", "specular"}
+    (the trivial predictor's constants, `trivial_levels`; None without them, and then the
+    trivial_* and skill_* are None), "sparsification": the curves, "per_material": the rows}.
     `progress(done, total, row)` is called after each material."""
     if not pairs:
         raise UmatError("nothing to evaluate: the list of materials is empty")
@@ -103,13 +135,7 @@ def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, ti
                                  overlap=overlap, seed=seed, trivial=trivial))
         if progress is not None:
             progress(i + 1, len(pairs), rows[-1])
-    means = {k: float(np.mean([r[k] for r in rows])) for k in TABLE2_KEYS}
-    flat_means = ({k: float(np.mean([r[f"trivial_{k}"] for r in rows])) for k in TABLE2_KEYS} if trivial is not None
-                  else dict.fromkeys(TABLE2_KEYS))
-    quality = sigma_brdf_quality(rows)
-    return {"n": len(rows), "samples": samples, "metrics": means,
-            "artifact_rate": float(np.mean([r["artifact"] for r in rows])),
-            "trivial": {**dict(zip(("roughness", "specular"), trivial or (None, None))), "metrics": flat_means},
-            "skill": {k: skill(means[k], flat_means[k]) for k in SKILL_KEYS},
-            "sparsification": quality.pop("sparsification"), **quality,
-            "per_material": rows}
+    summary, curves = summarise(rows)
+    return {"n": len(rows), "samples": samples, "test": summary,
+            "trivial_levels": dict(zip(("roughness", "specular"), trivial or (None, None))),
+            "sparsification": curves, "per_material": rows}

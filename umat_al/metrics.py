@@ -6,7 +6,7 @@ Map stacks are (5,H,W) tensors in umat_al.maps.CHANNELS order (n_x, n_y, n_z, ro
   the mean angle between normals in degrees).
 - `l_brdf`: rendered perceptual accuracy, the paper's Eq. (3), with K a constant grey albedo
   (render.GREY_ALBEDO) and S = render.LIGHT_VIEW_PAIRS; f·cos θ_l uses cos θ_l = l_z.
-- `table2`: the row of the paper's ablation table for one material, keys `TABLE2_KEYS`.
+- `table2`: the row of the paper's ablation table for one material, keys `umat_al.metric_names.TABLE2_KEYS`.
 - `artifacts`: the artifact detector (homogeneity, its ratio to the scan's, inverse mutual
   information; a map has artifacts when 2 of its 3 measures exceed `ARTIFACT_THRESHOLDS`).
 - `trivial_maps`, `stack_means`, `skill`: the trivial predictor (flat normals, the pool's mean
@@ -29,9 +29,6 @@ from umat_al.errors import BadMaps
 from umat_al.maps import N_CHANNELS, SLICES
 from umat_al.render import GREY_ALBEDO, LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
-#: table2's keys, in the paper's column order (ρ^S, ρ^R, L∠, L1^S, L1^R, L_BRDF): the one vocabulary of
-#: every output (`umat-al evaluate`, Round.metrics, report.json, the experiment, the benches).
-TABLE2_KEYS = ("spec_rho", "rough_rho", "angular_deg", "spec_l1", "rough_l1", "l_brdf")
 #: (t1, t2, t3) per map, from the paper's text (§6.2).
 ARTIFACT_THRESHOLDS = {"specular": (0.01, 1.41, 1.33), "roughness": (0.01, 0.99, 3.12)}
 #: Box-filter side = BOX_PER_INCH · PPI pixels; PPI unknown -> DEFAULT_PPI (the paper's scans).
@@ -216,8 +213,6 @@ def artifacts(scan: torch.Tensor, pred: torch.Tensor, *, ppi: float | None = Non
 
 # --- the trivial predictor ---------------------------------------------------------------
 
-#: The metrics whose skill over the trivial predictor every evaluation reports.
-SKILL_KEYS = ("l_brdf", "angular_deg")
 
 
 def trivial_maps(like: torch.Tensor, roughness: float, specular: float) -> torch.Tensor:

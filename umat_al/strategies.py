@@ -1,7 +1,8 @@
 """Active-learning strategies: a table of scored candidates in, an ordering (with reasons) out.
 
 A strategy is a subclass of `Strategy` that overrides only `compute_score` (higher = measure
-sooner).  The base class does the rest, the same way for every strategy: candidates whose
+sooner).  The cold start (`ColdStart`, a campaign's first pick, before any model exists) is one
+too: it orders the unscored candidates by a seeded random pick stratified by family.  The base class does the rest, the same way for every strategy: candidates whose
 score is not finite (NaN, ±inf) go last, in code order, with a reason saying so; equal scores
 are ordered by code, so an ordering never depends on the table's row order; every pick gets
 a rank (1 = measure first) and a one-line reason.
@@ -82,6 +83,9 @@ class Strategy:
     label: ClassVar[str]
     #: The candidate column the score is read from (None: the score is computed otherwise).
     column: ClassVar[str | None] = None
+    #: Whether it ranks by a trained model's scores; False only for the cold start, whose round
+    #: picks before anything is trained.
+    uses_model: ClassVar[bool] = True
 
     def __init__(self, *, seed: int = 0) -> None:
         self.seed = seed
@@ -131,8 +135,12 @@ class Strategy:
             picks.append(Pick(c.code, c.family, place, s, reason))
         return picks
 
-    def select(self, table: Sequence[Candidate], k: int) -> list[Pick]:
-        """The first `k` of `rank(table)`; k larger than the table is an error."""
+    def select(self, table: Sequence[Candidate], k: int, *, measured: Mapping[str, int] | None = None,
+               family_sizes: Mapping[str, int] | None = None) -> list[Pick]:
+        """The first `k` of `rank(table)`; k larger than the table is an error.  `measured` (per
+        family, the pool materials measured already) and `family_sizes` (per family, the pool's
+        size) are the pool around the candidates, for the strategies that spread their picks over
+        families by them (`ColdStart`); the others rank the table alone."""
         if k < 0:
             raise UmatError(f"cannot select {k} materials: k must be >= 0")
         if k > len(table):
@@ -238,6 +246,24 @@ class SigmaBrdfDiverse(Strategy):
         return f"{head}; {ordinal(m + 1)} {candidate.family} (−{self.penalty * m:g} spreads)"
 
 
+class ColdStart(Strategy):
+    """A campaign's first pick, with no model yet: seeded random, stratified by family
+    (`stratified_random`).  Not a campaign's strategy: round 0 uses it where too few pool
+    materials are measured for the first budget."""
+
+    name, label, uses_model = "cold_start", "cold start", False
+
+    def select(self, table: Sequence[Candidate], k: int, *, measured: Mapping[str, int] | None = None,
+               family_sizes: Mapping[str, int] | None = None) -> list[Pick]:
+        if k > len(table):
+            raise UmatError(f"cannot select {k} materials: only {len(table)} unmeasured candidates")
+        return stratified_random(table, k, seed=self.seed, have=measured, sizes=family_sizes)
+
+    def rank(self, table: Sequence[Candidate]) -> list[Pick]:
+        return self.select(table, len(table))
+
+
+#: The strategies a campaign may rank by (the cold start is not one of them: `COLD_START`).
 STRATEGIES: dict[str, type[Strategy]] = {
     cls.name: cls for cls in (SigmaBrdf, Random, SigmaNormals, SigmaRough, SigmaSpec, SigmaBrdfDiverse)
 }
@@ -245,12 +271,32 @@ STRATEGIES: dict[str, type[Strategy]] = {
 PAPER_STRATEGIES = (SigmaBrdf.name, Random.name, SigmaNormals.name, SigmaRough.name, SigmaSpec.name)
 
 
-def strategy_parameters(name: str) -> tuple[str, ...]:
-    """The parameters strategy `name` takes (its constructor's keyword arguments besides seed)."""
-    cls = STRATEGIES.get(name)
+#: The cold start's name: the strategy of a round 0 that picks before any model exists.
+COLD_START = ColdStart.name
+_ALL: dict[str, type[Strategy]] = {**STRATEGIES, COLD_START: ColdStart}
+
+
+def strategy_class(name: str) -> type[Strategy]:
+    """The strategy class registered as `name` (a campaign's strategies and the cold start);
+    UnknownStrategy, listing the strategies a campaign may choose, for any other name."""
+    cls = _ALL.get(name)
     if cls is None:
         raise UnknownStrategy(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
-    return tuple(p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "seed"))
+    return cls
+
+
+def check_campaign_strategy(name: str) -> str:
+    """`name` if a campaign may rank by it; UnknownStrategy otherwise (the cold start included:
+    it is round 0's pick, not a strategy to rank a pool by)."""
+    if name not in STRATEGIES:
+        why = " (the cold start is round 0's pick, not a campaign's strategy)" if name == COLD_START else ""
+        raise UnknownStrategy(f"unknown strategy {name!r}{why}; known: {', '.join(STRATEGIES)}")
+    return name
+
+
+def strategy_parameters(name: str) -> tuple[str, ...]:
+    """The parameters strategy `name` takes (its constructor's keyword arguments besides seed)."""
+    return tuple(p for p in inspect.signature(strategy_class(name).__init__).parameters if p not in ("self", "seed"))
 
 
 def get_strategy(name: str, *, seed: int = 0, params: Mapping[str, Any] | None = None) -> Strategy:
@@ -263,7 +309,7 @@ def get_strategy(name: str, *, seed: int = 0, params: Mapping[str, Any] | None =
         raise UmatError(f"strategy {name} takes no parameter {', '.join(map(repr, unknown))}; "
                         f"it takes: {', '.join(known) or 'none'}")
     try:
-        return STRATEGIES[name](seed=seed, **dict(params or {}))
+        return _ALL[name](seed=seed, **dict(params or {}))
     except (TypeError, ValueError) as e:
         raise UmatError(f"strategy {name}: bad parameters {dict(params or {})} ({e})") from None
 

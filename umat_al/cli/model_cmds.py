@@ -151,36 +151,38 @@ def _num(value, digits: int = 4) -> str:
 def _print_report(report: dict) -> None:
     from rich.table import Table
 
-    trivial = report["trivial"]
+    from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS
+
+    test, levels = report["test"], report["trivial_levels"]
     table = Table(title=f"{report['n']} held-out materials, model step {report['model']['step']}")
     for header in ("metric", "model", "trivial predictor", "skill"):
         table.add_column(header, justify="left" if header == "metric" else "right")
-    for key, value in report["metrics"].items():
-        table.add_row(key, f"{value:.4f}", _num(trivial["metrics"][key]),
-                      _num(report["skill"][key], 3) if key in report["skill"] else "")
-    table.add_row("artifact rate", f"{report['artifact_rate']:.3f}", "", "")
+    for key in TABLE2_KEYS:
+        table.add_row(key, _num(test[key]), _num(test.get(f"trivial_{key}")),
+                      _num(test[f"skill_{key}"], 3) if key in SKILL_LABELS else "")
+    table.add_row("artifact rate", _num(test["artifact_rate"], 3), "", "")
     console.print(table)
-    if trivial["roughness"] is None:
+    if levels["roughness"] is None:
         console.print("trivial predictor: n/a (none of the run's training materials is in this library, so their "
                       "mean roughness and specular are unknown)", highlight=False, soft_wrap=True)
     else:
-        console.print(f"trivial predictor: flat normals, roughness {trivial['roughness']:.3f} and specular "
-                      f"{trivial['specular']:.3f} everywhere (the training materials' means); "
+        console.print(f"trivial predictor: flat normals, roughness {levels['roughness']:.3f} and specular "
+                      f"{levels['specular']:.3f} everywhere (the training materials' means); "
                       f"skill = 1 − model/trivial (≤ 0: no better than the trivial predictor)",
                       highlight=False, soft_wrap=True)
     sigma = Table(title="σ_BRDF against L_BRDF")
     sigma.add_column("measure")
     sigma.add_column("value", justify="right")
-    sigma.add_row("Pearson(σ_BRDF, L_BRDF)", _num(report["pearson_sigma_lbrdf"], 3))
-    sigma.add_row("Spearman(σ_BRDF, L_BRDF)", _num(report["spearman_sigma_lbrdf"], 3))
-    sigma.add_row("AUSE (0: σ_BRDF orders the errors perfectly)", _num(report["ause"]))
-    sigma.add_row("AUSE of a random ranking", _num(report["ause_random"]))
-    k = report["topk_k"]
+    sigma.add_row("Pearson(σ_BRDF, L_BRDF)", _num(test["pearson_sigma_lbrdf"], 3))
+    sigma.add_row("Spearman(σ_BRDF, L_BRDF)", _num(test["spearman_sigma_lbrdf"], 3))
+    sigma.add_row("AUSE (0: σ_BRDF orders the errors perfectly)", _num(test["ause"]))
+    sigma.add_row("AUSE of a random ranking", _num(test["ause_random"]))
+    k = test["topk_k"]
     sigma.add_row(f"top-{k} capture (share of the {k} worst among the {k} highest σ_BRDF)"
-                  if k else "top-k capture", _num(report["topk_capture"], 3))
+                  if k else "top-k capture", _num(test["topk_capture"], 3))
     console.print(sigma)
-    behind = [f"{key} (skill {value:.3g})" for key, value in report["skill"].items()
-              if value is not None and value <= 0]
+    behind = [f"{key} (skill {test[f'skill_{key}']:.3g})" for key in SKILL_LABELS
+              if test[f"skill_{key}"] is not None and test[f"skill_{key}"] <= 0]
     if behind:
         err_console.print(f"warning: the model does not beat the trivial predictor on {' and '.join(behind)}",
                           style="yellow", markup=False, highlight=False, soft_wrap=True)

@@ -1,0 +1,69 @@
+"""One evaluation: `umat-al evaluate` and a round summarise the same rows into the same keys, and a
+round's evaluation reads each scan once."""
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines import evaluation
+from umat_al import io
+from umat_al.data import read_library
+from umat_al.evaluation import embed_scan, evaluate_pairs, summarise
+from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS, TRIVIAL_KEYS
+from umat_al.model import build_generator
+
+HOW = dict(samples=3, tile=64, overlap=16, seed=2)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_generator("tiny").eval()
+
+
+@pytest.fixture(scope="module")
+def pairs(library):
+    return read_library(library)
+
+
+def test_evaluate_and_a_round_give_the_same_summary(model, pairs):
+    test, trivial = pairs[:4], (0.4, 0.3)
+    cli = evaluate_pairs(model, test, trivial=trivial, **HOW)
+    rnd = evaluation.test_metrics(model, [(p.code, p.family, p.scan, p.maps) for p in test], [], trivial=trivial, **HOW)
+    assert cli["test"] == rnd["test"] and cli["sparsification"] == rnd["sparsification"]
+    keys = set(cli["test"])
+    assert set(TABLE2_KEYS) | {f"trivial_{k}" for k in TRIVIAL_KEYS} | {f"skill_{k}" for k in SKILL_LABELS} <= keys
+    assert cli["test"]["l_brdf"] == pytest.approx(np.mean([r["l_brdf"] for r in cli["per_material"]]))
+    assert cli["test"]["skill_l_brdf"] == pytest.approx(1 - cli["test"]["l_brdf"] / cli["test"]["trivial_l_brdf"])
+    assert cli["trivial_levels"] == {"roughness": 0.4, "specular": 0.3}
+
+
+def test_without_a_trivial_predictor_its_keys_are_none():
+    rows = [{"code": c, "family": "satin", **{k: float(i) for k in TABLE2_KEYS},
+             **{f"trivial_{k}": None for k in TABLE2_KEYS}, "artifact": i == 0, "sigma_brdf": -float(i)}
+            for i, c in enumerate("ABC")]
+    summary, _ = summarise(rows)
+    assert summary["l_brdf"] == 1.0 and summary["artifact_rate"] == pytest.approx(1 / 3)
+    assert all(summary[f"trivial_{k}"] is None for k in TRIVIAL_KEYS)
+    assert all(summary[f"skill_{k}"] is None for k in SKILL_LABELS)
+
+
+def test_a_round_reads_each_scan_once_and_embeds_every_one(model, pairs, monkeypatch):
+    test, pool = pairs[:3], pairs[3:7]
+    everyone = [(p.code, p.family, "test", p.scan) for p in test] + [(p.code, p.family, "pool", p.scan) for p in pool]
+    read, real = [], io.read_scan
+
+    def counting(path, *a, **k):
+        read.append(str(path))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(io, "read_scan", counting)
+    out = evaluation.test_metrics(model, [(p.code, p.family, p.scan, p.maps) for p in test], everyone, **HOW)
+    assert sorted(read) == sorted(str(p.scan) for p in test + pool)
+    # The same map as embedding every scan afresh.
+    monkeypatch.setattr(io, "read_scan", real)
+    vecs = {p.code: embed_scan(model, real(p.scan).rgb, side=HOW["tile"]) for p in test + pool}
+    again = evaluation.embedding(model, everyone, side=HOW["tile"])
+    assert out["embedding"] == again
+    assert again == evaluation.embedding(model, everyone, side=HOW["tile"], known=vecs)
+    assert [pt["code"] for pt in out["embedding"]["points"]] == [c for c, *_ in everyone]
