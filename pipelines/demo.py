@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from catalog import queries
+from catalog.db import open_catalog
 from umat_al.io import atomic_bytes
 
 
@@ -81,10 +83,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _test_codes(db: str) -> set[str]:
-    from catalog import queries
-    from catalog.db import open_catalog
-
-    with open_catalog(db).session() as s:
+    with open_catalog(db) as cat, cat.session() as s:
         return {r.code for r in queries.materials(s, split="test")}
 
 

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rich.console import Console
 from sqlalchemy import select
 
 from catalog.db import Catalog, init_catalog, shown
@@ -431,8 +432,6 @@ def _workers(config: ExperimentConfig, url: str, units: list[Unit], jobs: int, *
 
 def _worker(argv: list[str]) -> int:
     """A worker of `run_experiment(jobs=N)`: drive the given campaigns, write no report."""
-    from rich.console import Console
-
     console = Console(stderr=True)
     fields = json.loads(argv[0])
     config = ExperimentConfig(**{**fields, "library": Path(fields["library"]), "db": os.environ[WORKER_DB]})

@@ -31,6 +31,7 @@ import torch
 
 from umat_al import io
 from umat_al.errors import BadCheckpoint
+from umat_al.model import Generator
 
 CHECKPOINTS = "checkpoints"
 LATEST = "LATEST"
@@ -219,8 +220,6 @@ def load_state(ckpt: Checkpoint) -> dict[str, Any]:
 
 def build_generator_from(ckpt: Checkpoint) -> torch.nn.Module:
     """A fresh Generator with the configuration recorded in the checkpoint (untrained)."""
-    from umat_al.model import Generator
-
     config = ckpt.meta.get("generator")
     if not isinstance(config, dict):
         raise BadCheckpoint(f"{ckpt.path / META_FILE}: no generator configuration")

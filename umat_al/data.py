@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from umat_al import io, mapio
 from umat_al.errors import BadManifest, UmatError
 
 MANIFEST = "manifest.csv"
@@ -127,9 +128,6 @@ def validation_split(pairs: Sequence[Pair], count: int, *, seed: int = 0) -> tup
 
 def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(scan (3,H,W), maps (5,H,W), ppi) as float32, checked and with unit normals."""
-    from umat_al import io
-    from umat_al import mapio
-
     scan = io.read_scan(pair.scan)
     stack = mapio.read_maps(pair.maps)
     mapio.check_same_size(scan, stack, source=f"{pair.code} ({pair.scan.name}, {pair.maps.name})")

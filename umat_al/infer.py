@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from umat_al.errors import UmatError
+from umat_al.uncertainty import mc_predict, stratified_pixels
 
 
 @dataclass
@@ -111,8 +112,6 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
     boxes = [(t, l) for t in rows for l in cols]
     grid = None
     if samples > 0 and pixels is not None and pixels < height * width:
-        from umat_al.uncertainty import stratified_pixels
-
         grid = stratified_pixels(height, width, pixels, seed=pixel_seed)
         gy, gx = grid // width, grid % width
         owner = owners(gy, rows, th) * len(cols) + owners(gx, cols, tw)  # box index of each grid pixel
@@ -143,8 +142,6 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
                         add("maps", y, t, l, win)
                         weight[:, t:t + th, l:l + tw] += win
             else:
-                from umat_al.uncertainty import mc_predict
-
                 for k, (t, l) in enumerate(boxes):
                     t1 = time.perf_counter()
                     win = blend_window(t, l, th, tw, height, width, overlap)

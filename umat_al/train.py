@@ -38,6 +38,8 @@ from umat_al.data import Pair, PairDataset, pairs_from_paths
 from umat_al.errors import RunConflict, UmatError
 from umat_al.infer import predict_tiled
 from umat_al.losses import LossConfig, discriminator_loss, generator_loss, l1_per_map
+from umat_al.metrics import table2
+from umat_al.model import build_discriminator, build_generator
 
 #: Settings that change only how often a run reports or saves; a resume may change them.  `steps`
 #: too, unless it sets the length of a cosine schedule or of the L1 warm-up (`TrainConfig.progress_only`).
@@ -249,8 +251,6 @@ def _set_rng_state(state: dict[str, Any], gens: dict[str, torch.Generator]) -> N
 def validate(model: torch.nn.Module, dataset: PairDataset, *, tile: int = 512) -> dict[str, float]:
     """Table-2 metrics of `model` on whole images, and `l1` (the sum of the per-map L1 terms, the
     objective's own measure), averaged over the pairs of `dataset`."""
-    from umat_al.metrics import table2
-
     rows = []
     for i in range(len(dataset)):
         scan, maps = dataset[i]
@@ -308,8 +308,6 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     The source run is only read; its checkpoint is copied into `out_dir` and recorded in
     config.json, so resuming the new run needs the same `init_from`.
     """
-    from umat_al.model import build_discriminator, build_generator
-
     t_start = time.perf_counter()
     out = Path(out_dir)
     pairs, val = _as_pairs(pairs), _as_pairs(val_pairs or [])

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from umat_al.errors import OutputNotEmpty
+from umat_al import io, mapio
 from umat_al.io import atomic, atomic_bytes, linear_to_srgb
 from umat_al.synth.heightfields import FAMILIES
 from umat_al.synth.materials import SynthMaterial, generate_material
@@ -72,9 +73,6 @@ def _check_out(out: Path, settings: dict) -> None:
 
 def _make(job: tuple) -> tuple[int, SynthMaterial | None]:
     """Generate and write material i; return it if the contact sheet needs it (a worker's task)."""
-    from umat_al import io
-    from umat_al import mapio
-
     out, i, code, family, size, seed, ood, glossy, keep = job
     m = generate_material(family, size=size, seed=material_seed(seed, i), ood=ood, glossy=glossy)
     io.write_scan(out / "scans" / f"{code}.tif", m.scan, bits=16, ppi=1000.0, datetime=SCAN_DATETIME)
