@@ -42,9 +42,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cat = open_catalog(args.db)
     folder = args.out / "data"
-    with cat.session() as s:
+    with open_catalog(args.db) as cat, cat.session() as s:
         camp = s.scalar(select(Campaign).where(Campaign.name == args.campaign))
         if camp is None:
             raise SystemExit(f"{args.db}: no campaign {args.campaign!r}")
