@@ -1,17 +1,22 @@
 """Does the tile a trained model predicts with change its test accuracy?
 
-    .venv/bin/python bench/tile_size.py --library LIB --run RUN [--tiles 256:32,128:32,64:16]
+    .venv/bin/python bench/tile_size.py --library LIB --run RUN [RUN ...] [--tiles 256:32,128:32,64:16]
+                                        [--samples 16 --pixels 4096]
 
-RUN is a training run directory (e.g. one of bench/learning_curve.py's OUT/LIB/F-seedS);
-LIB its library, whose test split is the catalog's (bench/learning_curve.split).  Prints, per
-tile:overlap, the mean test L_BRDF, angular error and roughness/specular L1 of the deterministic
-prediction.  A model trained on 64² crops with GroupNorm (statistics over the whole input) sees
-other statistics in a 256² tile than in training.
+Each RUN is a training run directory (one of bench/learning_curve.py's OUT/LIB/F-seedS, or a
+round's `model/` folder); LIB its library, whose test split is the catalog's
+(bench/learning_curve.split).  Prints, per run and tile:overlap, the mean test L_BRDF, angular
+error and roughness/specular L1 of the deterministic prediction, and the seconds per scan of that
+prediction and of a round's σ (MC Dropout with `--samples` on a `--pixels` grid, what scoring
+does), with their ratio to the first setting's; then, per setting, the mean over the runs of the
+difference to the first setting.  A model trained on 64² crops with GroupNorm (statistics over
+the whole input) sees other statistics in a 256² tile than in training.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
@@ -30,22 +35,46 @@ KEYS = ("l_brdf", "angular_deg", "rough_l1", "spec_l1")
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--library", type=Path, required=True)
-    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--run", type=Path, required=True, nargs="+")
     ap.add_argument("--tiles", default="256:32,128:32,64:16", help="tile:overlap, comma-separated")
+    ap.add_argument("--samples", type=int, default=16, help="MC-Dropout samples of the timed σ (a campaign's)")
+    ap.add_argument("--pixels", type=int, default=4096, help="σ's pixel grid (a campaign's score_pixels)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     _, test = split(read_library(args.library))
-    model = checkpoint.load_generator(args.run)
     truth = {p.code: torch.from_numpy(mapio.read_maps(p.maps).to_array()) for p in test}
-    print(f"{args.run}: {len(test)} test materials")
-    for spec in args.tiles.split(","):
-        tile, overlap = (int(v) for v in spec.split(":"))
-        rows = [table2(truth[p.code], torch.from_numpy(np.ascontiguousarray(
-            predict_tiled(model, read_scan(p.scan).rgb, tile=tile, overlap=overlap).maps, dtype=np.float32)))
-            for p in test]
-        print(f"tile {tile:4d} overlap {overlap:3d}: " + ", ".join(f"{k} {np.mean([r[k] for r in rows]):.4f}"
-                                                               for k in KEYS), flush=True)
+    scans = {p.code: read_scan(p.scan).rgb for p in test}
+    specs = [tuple(int(v) for v in spec.split(":")) for spec in args.tiles.split(",")]
+    gains: dict[tuple[int, int], list[np.ndarray]] = {s: [] for s in specs}
+    for run in args.run:
+        model = checkpoint.load_generator(run)
+        print(f"{run}: {len(test)} test materials", flush=True)
+        first = None
+        for tile, overlap in specs:
+            t0 = time.perf_counter()
+            rows = [table2(truth[p.code], torch.from_numpy(np.ascontiguousarray(
+                predict_tiled(model, scans[p.code], tile=tile, overlap=overlap).maps, dtype=np.float32)))
+                for p in test]
+            predict_s = (time.perf_counter() - t0) / len(test)
+            timed = test[:4]
+            t0 = time.perf_counter()
+            for p in timed:
+                predict_tiled(model, scans[p.code], tile=tile, overlap=overlap, samples=args.samples, seed=0,
+                              pixels=args.pixels)
+            sigma_s = (time.perf_counter() - t0) / len(timed)
+            means = np.array([np.mean([r[k] for r in rows]) for k in KEYS])
+            first = (means, predict_s, sigma_s) if first is None else first
+            gains[(tile, overlap)].append(means - first[0])
+            print(f"tile {tile:4d} overlap {overlap:3d}: " + ", ".join(f"{k} {v:.4f}" for k, v in zip(KEYS, means))
+                  + f"; {predict_s:.3f} s/scan ({predict_s / first[1]:.2f}x), σ {sigma_s:.3f} s/scan "
+                  f"({sigma_s / first[2]:.2f}x)", flush=True)
+    if len(args.run) > 1:
+        for (tile, overlap), diffs in gains.items():
+            d = np.array(diffs)
+            print(f"tile {tile:4d} overlap {overlap:3d} minus the first, mean (min..max) over {len(d)} runs: "
+                  + ", ".join(f"{k} {m:+.4f} ({lo:+.4f}..{hi:+.4f})"
+                              for k, m, lo, hi in zip(KEYS, d.mean(0), d.min(0), d.max(0))))
 
 
 if __name__ == "__main__":
