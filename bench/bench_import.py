@@ -32,14 +32,14 @@ def run(n: int, size: int, root: Path) -> dict:
     for f in files:
         io.read_scan(f)
     read_s = time.perf_counter() - t0
-    cat = init_catalog(str(root / f"bench{size}.db"))
-    t0 = time.perf_counter()
-    summary = import_scans(cat, [folder], family="plain")
-    import_s = time.perf_counter() - t0
-    assert len(summary.added) == n
-    t0 = time.perf_counter()
-    again = import_scans(cat, [folder], family="plain")
-    reimport_s = time.perf_counter() - t0
+    with init_catalog(str(root / f"bench{size}.db")) as cat:
+        t0 = time.perf_counter()
+        summary = import_scans(cat, [folder], family="plain")
+        import_s = time.perf_counter() - t0
+        assert len(summary.added) == n
+        t0 = time.perf_counter()
+        again = import_scans(cat, [folder], family="plain")
+        reimport_s = time.perf_counter() - t0
     assert len(again.present) == n
     mb = sum(f.stat().st_size for f in files) / 1e6
     return {"size": size, "n": n, "MB": mb, "import_s": import_s, "scans_per_s": n / import_s,

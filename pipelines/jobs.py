@@ -50,7 +50,7 @@ from umat_al import checkpoint
 from umat_al.checkpoint import CALIBRATION, write_json_atomic
 from umat_al.data import Pair
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
-from umat_al.strategies import Candidate, Pick, get_strategy
+from umat_al.strategies import Candidate, Pick, get_strategy, strategy_class
 from umat_al.train import train as run_training
 
 class NothingToTrain(UmatError):
@@ -409,7 +409,9 @@ def pick(step: Step, *, budget: float) -> str:
         p = pool(s, camp)
         table, best = _candidates(s, rnd, p)
     sizes = Counter(p.family.values())
-    params = step.setting(camp, "strategy_params") if rnd.strategy == camp.strategy else None
+    # The campaign's strategy takes its parameters; the cold start (round 0, so seeded by the
+    # campaign's seed alone) takes none.
+    params = step.setting(camp, "strategy_params") if strategy_class(rnd.strategy).uses_model else None
     strategy = get_strategy(rnd.strategy, seed=camp.seed + rnd.index, params=params)
     picks = strategy.select(table, _k(p, budget), measured=p.labeled_by_family(), family_sizes=sizes)
     _thumbnails(step, camp, rnd, picks, {code: sc.map_sha256 for code, sc in best.items()})

@@ -36,15 +36,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from pipelines.formatting import is_number
+
 if TYPE_CHECKING:
     from umat_al.calibration import Calibration
 
 #: The names of the two rules, in the order they are judged (and named in a verdict).
 IMPROVEMENT, TARGET = "improvement", "target"
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def relative_improvement(before: float, after: float) -> float:
@@ -89,7 +87,7 @@ def improvement_rule(rounds: Sequence[Evaluated], min_improvement: float) -> Jud
     if len(rounds) < 3:
         return Judgement(IMPROVEMENT, None, f"needs 3 evaluated rounds, has {len(rounds)}", numbers)
     first, last = rounds[-3], rounds[-1]
-    missing = [r.index for r in rounds[-3:] if not _is_number(r.l_brdf) or r.l_brdf <= 0]
+    missing = [r.index for r in rounds[-3:] if not is_number(r.l_brdf) or r.l_brdf <= 0]
     if missing:
         return Judgement(IMPROVEMENT, None, f"round {missing[0]} has no test L_BRDF (no test material was "
                                             f"measured)", numbers)
@@ -117,7 +115,7 @@ def target_rule(cal: Calibration | None, sigmas: Sequence[float], target: float,
         return Judgement(TARGET, None, f"cannot judge without σ_BRDF read as an expected error: {reason}", numbers)
     if not sigmas:
         return Judgement(TARGET, None, "no unmeasured pool scan was scored", numbers)
-    unusable = sum(not _is_number(s) for s in sigmas)
+    unusable = sum(not is_number(s) for s in sigmas)
     if unusable:
         return Judgement(TARGET, None, f"{unusable} of the {len(sigmas)} unmeasured scans have no finite σ_BRDF",
                          numbers)
@@ -227,8 +225,8 @@ def would_stop(runs: dict[str, dict[str, list[dict]]], facts: dict[str, dict], *
             seeds[seed] = {**_seed_stop(points, threshold, final, pool), "final": final,
                            "min_improvement": threshold}
         known = [s for s in seeds.values() if not s["pending"]]
-        finals = [s["full_l_brdf"] for s in seeds.values() if _is_number(s["full_l_brdf"])]
-        at = [s["l_brdf"] for s in known if _is_number(s["l_brdf"])]
+        finals = [s["full_l_brdf"] for s in seeds.values() if is_number(s["full_l_brdf"])]
+        at = [s["l_brdf"] for s in known if is_number(s["l_brdf"])]
         budget = _mean([s["budget"] for s in known])
         final = max((s["final"] for s in seeds.values()), default=None)
         l_stop, l_full = _mean(at), _mean(finals)

@@ -20,9 +20,12 @@ none lands outside its folder.
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
+import numpy as np
+from matplotlib import colormaps
 from sqlalchemy import select
 
 from catalog.db import Catalog
@@ -30,6 +33,7 @@ from catalog.fsck import Outside
 from catalog.models import Checkpoint, Measurement, Round, Scan
 from catalog.names import safe_child
 from pipelines.map_columns import measurement_hashes
+from umat_al import io as images
 from umat_al.errors import UmatError
 from umat_al.maps import MAP_TAGS
 
@@ -139,10 +143,6 @@ def shrink(arr, side: int):
 
 def npy_bytes(arr) -> bytes:
     """An array as .npy bytes (float16: a σ map for display, not for arithmetic)."""
-    import io
-
-    import numpy as np
-
     buf = io.BytesIO()
     np.save(buf, np.asarray(arr, dtype=np.float16), allow_pickle=False)
     return buf.getvalue()
@@ -150,13 +150,6 @@ def npy_bytes(arr) -> bytes:
 
 def thumbnail(path: Path, scan_path: Path, sigma_npy: bytes | None, *, side: int = 128) -> Path:
     """`path`: the scan (sRGB) beside its σ_BRDF pixel map (magma, min→max of that map)."""
-    import io
-
-    import numpy as np
-    from matplotlib import colormaps
-
-    from umat_al import io as images
-
     rgb = shrink(images.read_scan(scan_path).rgb, side)
     panels = [np.clip(images.linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1)]
     if sigma_npy is not None:

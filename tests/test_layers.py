@@ -57,3 +57,15 @@ def test_lower_layers_do_not_import_higher_ones(low, high):
     wrong = sorted(f"{a} -> {b}" for a, deps in graph.items() if a.startswith(low) for b in deps
                    if b.startswith(high))
     assert wrong == []
+
+
+def test_reading_rounds_and_the_catalog_needs_no_torch():
+    """What the reports, `round status` and `campaign create` import loads no torch (the reason the
+    few imports of torch inside their functions are there)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, catalog.db, pipelines.campaigns, pipelines.report, pipelines.round_metrics; "
+            "print(sorted(m for m in ('torch', 'umat_al.model') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

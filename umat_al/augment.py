@@ -23,33 +23,44 @@ import torch
 import torch.nn.functional as F
 
 from umat_al.errors import UmatError
+from umat_al.maps import SLICES
 
 Pair = tuple[torch.Tensor, torch.Tensor]
 
 
 # --- geometric ops: (scan, maps) -> (scan, maps), batched or not -------------------------------
 
+_NRM = SLICES["normals"]
+_NX, _NY = _NRM.start, _NRM.start + 1  # the normal's x (right) and y (up the image) components
+
+
 def _turn_normals(maps: torch.Tensor, cos: float, sin: float) -> torch.Tensor:
     """Rotate the (n_x, n_y) of every normal by the angle with this cos/sin."""
-    nx, ny = maps[..., 0:1, :, :], maps[..., 1:2, :, :]
-    return torch.cat([cos * nx - sin * ny, sin * nx + cos * ny, maps[..., 2:, :, :]], dim=-3)
+    nx, ny = maps[..., _NX, :, :], maps[..., _NY, :, :]
+    out = maps.clone()
+    out[..., _NX, :, :], out[..., _NY, :, :] = cos * nx - sin * ny, sin * nx + cos * ny
+    return out
 
 
 def _renormalise(maps: torch.Tensor) -> torch.Tensor:
-    n = maps[..., :3, :, :]
-    return torch.cat([n / n.norm(dim=-3, keepdim=True).clamp_min(1e-8), maps[..., 3:, :, :]], dim=-3)
+    out = maps.clone()
+    n = maps[..., _NRM, :, :]
+    out[..., _NRM, :, :] = n / n.norm(dim=-3, keepdim=True).clamp_min(1e-8)
+    return out
 
 
 def hflip(scan: torch.Tensor, maps: torch.Tensor) -> Pair:
     """Mirror left-right; n_x changes sign."""
-    maps = maps.flip(-1)
-    return scan.flip(-1), torch.cat([-maps[..., 0:1, :, :], maps[..., 1:, :, :]], dim=-3)
+    maps = maps.flip(-1)  # a copy
+    maps[..., _NX, :, :] *= -1
+    return scan.flip(-1), maps
 
 
 def vflip(scan: torch.Tensor, maps: torch.Tensor) -> Pair:
     """Turn upside down; n_y changes sign."""
-    maps = maps.flip(-2)
-    return scan.flip(-2), torch.cat([maps[..., 0:1, :, :], -maps[..., 1:2, :, :], maps[..., 2:, :, :]], dim=-3)
+    maps = maps.flip(-2)  # a copy
+    maps[..., _NY, :, :] *= -1
+    return scan.flip(-2), maps
 
 
 def rot90(scan: torch.Tensor, maps: torch.Tensor, k: int) -> Pair:

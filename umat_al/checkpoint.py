@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load_file, save_file
 
 from umat_al import io
 from umat_al.errors import BadCheckpoint
@@ -85,8 +86,6 @@ def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
     `best=True` writes the validation-selected model instead: `best-<step>`, named by BEST,
     and only the newest one is kept; LATEST and the step dirs are untouched.
     """
-    from safetensors.torch import save_file
-
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     name = f"{'best' if best else 'step'}-{step:07d}"
@@ -196,8 +195,6 @@ def _verified(ckpt: Checkpoint, fname: str) -> Path:
 
 def load_weights(module: torch.nn.Module, ckpt: Checkpoint, fname: str) -> torch.nn.Module:
     """Load `fname` of `ckpt` into `module` (strict); any mismatch raises BadCheckpoint."""
-    from safetensors.torch import load_file
-
     path = _verified(ckpt, fname)
     try:
         tensors = load_file(str(path))

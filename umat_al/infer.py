@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from umat_al.errors import UmatError
+from umat_al.maps import N_CHANNELS, SLICES
 from umat_al.uncertainty import mc_predict, stratified_pixels
 
 
@@ -116,7 +117,7 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
         gy, gx = grid // width, grid % width
         owner = owners(gy, rows, th) * len(cols) + owners(gx, cols, tw)  # box index of each grid pixel
         on_grid: dict[str, torch.Tensor] = {}
-    acc = {"maps": torch.zeros(5, height, width)}
+    acc = {"maps": torch.zeros(N_CHANNELS, height, width)}
     weight = torch.zeros(1, height, width)
 
     def add(name: str, value: torch.Tensor, top: int, left: int, win: torch.Tensor) -> None:
@@ -174,7 +175,8 @@ def predict_tiled(model: torch.nn.Module, scan_rgb, *, tile: int = 512, overlap:
     if grid is not None:
         acc.update({name: v[None] for name, v in on_grid.items()})
     maps = acc.pop("maps")
-    maps[:3] /= maps[:3].norm(dim=0, keepdim=True).clamp_min(1e-6)
+    nrm = SLICES["normals"]
+    maps[nrm] /= maps[nrm].norm(dim=0, keepdim=True).clamp_min(1e-6)
     out = TiledPrediction(maps=maps.numpy(), timings={
         "model_s": model_s, "tiles": float(len(boxes)), "tile_h": float(th), "tile_w": float(tw),
         "overlap": float(overlap)})

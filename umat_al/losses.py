@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from umat_al.errors import UmatError
-from umat_al.maps import SLICES
+from umat_al.maps import MAPS, N_CHANNELS, SLICES
 from umat_al.render import LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
 
 
@@ -88,13 +88,19 @@ def l1_per_map(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tens
 RENDER_EPS = 1e-6
 
 
+_NRM, _RGH, _SPC = SLICES["normals"], SLICES["roughness"], SLICES["specular"]
+#: Each channel mapped to [-1, 1] for the style features: unit vectors are already, [0, 1] maps are 2x - 1.
+_STYLE_SCALE = tuple(s for m in MAPS for s in [1.0 if m.vector else 2.0] * m.channels)
+_STYLE_SHIFT = tuple(s for m in MAPS for s in [0.0 if m.vector else 1.0] * m.channels)
+
+
 def render_loss(pred: torch.Tensor, target: torch.Tensor, *, pairs: torch.Tensor = LIGHT_VIEW_PAIRS) -> torch.Tensor:
     """Eq. (3) of the paper on (B,5,H,W) stacks, differentiable: the mean over pixels of
     sqrt(mean over the light-view pairs of cbrt(cos²θ_l (f(target) − f(pred))² + ε)), f the BRDF
     with the metrics' grey albedo: `umat_al.metrics.l_brdf` plus at most ε^(1/6) = 0.1 (what identical
     maps cost), with bounded gradients where the two agree."""
     light, view = pairs[:, 0].to(pred), pairs[:, 1].to(pred)
-    fp, ft = (brdf_grey(m[:, :3], m[:, 3:4], m[:, 4:5], light, view) for m in (pred, target))
+    fp, ft = (brdf_grey(m[:, _NRM], m[:, _RGH], m[:, _SPC], light, view) for m in (pred, target))
     cos2 = light_cosine(light).square()[None, :, None, None]
     per_pixel = (cos2 * (ft - fp).square() + RENDER_EPS).pow(1.0 / 3.0).mean(1).sqrt()
     return per_pixel.mean()
@@ -164,8 +170,8 @@ class StyleLoss(nn.Module):
                 generator: torch.Generator | None = None) -> torch.Tensor:
         channels = torch.randperm(pred.shape[1], generator=generator, device=_rng_device(generator))[:3]
         channels = channels.to(pred.device)
-        scale = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0], device=pred.device).view(1, 5, 1, 1)
-        shift = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0], device=pred.device).view(1, 5, 1, 1)
+        scale = torch.tensor(_STYLE_SCALE, device=pred.device).view(1, N_CHANNELS, 1, 1)
+        shift = torch.tensor(_STYLE_SHIFT, device=pred.device).view(1, N_CHANNELS, 1, 1)
         p, t = ((m * scale - shift).index_select(1, channels) for m in (pred, target))
         return sum((gram(a) - gram(b)).abs().mean() for a, b in zip(self.features(p), self.features(t)))
 

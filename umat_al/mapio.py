@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 
 from umat_al.errors import BadMaps, UnreadableImage, UnwritableImage
 from umat_al.io import FORMATS, Scan, atomic_image, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
@@ -105,8 +106,6 @@ def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapS
 
 def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) -> list[Path]:
     """Write a stack as one EXR (float32, or half) or three 16-bit per-map files; return the paths."""
-    import OpenEXR
-
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix != ".exr" and suffix not in _MAP_SUFFIXES:

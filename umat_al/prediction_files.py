@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 import torch
 
 from umat_al import io, mapio
@@ -47,8 +48,6 @@ def _scaled(sigma: np.ndarray) -> tuple[np.ndarray, float]:
 
 def _write_exr(path, channels: dict[str, np.ndarray]) -> None:
     """A float32 EXR of named single-channel planes (the σ maps), written atomically."""
-    import OpenEXR
-
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     planes = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in channels.items()}
     atomic(path, lambda tmp: OpenEXR.File(header, planes).write(tmp))

@@ -41,6 +41,8 @@ import torch
 from umat_al.maps import SLICES
 from umat_al.render import ALPHA_MIN, GREY_ALBEDO, LIGHT_VIEW_PAIRS, SPECULAR_F0, half_vectors, light_cosine
 
+_NRM, _RGH, _SPC = SLICES["normals"], SLICES["roughness"], SLICES["specular"]
+
 #: ε inside Eq. (2)'s log: the floor for identical samples is log(EPS).
 EPS = 1e-6
 #: MC Dropout samples per prediction (N).
@@ -139,10 +141,10 @@ def _log_spread(samples: torch.Tensor, pairs: torch.Tensor, eps: float) -> torch
         c = part.shape[-1]
         dots, root, y, valid = dots_buf[:, :c], root_buf[:, :c], y_buf[:, :c], valid_buf[:, :c]
         shift, acc1, acc2 = shift_buf[:, :c], acc1_buf[:, :c], acc2_buf[:, :c]
-        normals = part[:, :3].contiguous()  # (N,3,c), normalised (norm on strided views is slow)
+        normals = part[:, _NRM].contiguous()  # (N,3,c), normalised (norm on strided views is slow)
         normals.div_(normals.square().sum(1, keepdim=True).sqrt_().clamp_min_(1e-12))
-        a2 = part[:, 3:4].square().clamp_min_(ALPHA_MIN).square_()  # α², (N,1,c)
-        f0 = SPECULAR_F0 * part[:, 4:5]
+        a2 = part[:, _RGH].square().clamp_min_(ALPHA_MIN).square_()  # α², (N,1,c)
+        f0 = SPECULAR_F0 * part[:, _SPC]
         ab = torch.cat([a2 * f0, a2 * (1.0 - f0)], dim=1)  # (N,2,c): F0 and 1−F0 parts of α²F
         oma2, neg_oma2 = 1.0 - a2, a2 - 1.0
         acc1.zero_()

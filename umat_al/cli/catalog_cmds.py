@@ -43,9 +43,9 @@ def init(db: DbOption = None,
     """
     from catalog.db import init_catalog, shown
 
-    cat = init_catalog(db, store, runs)
-    console.print(f"catalog ready: {shown(cat.url)}  (store: {cat.store.root.absolute()}, "
-                  f"runs: {cat.runs.absolute()})", highlight=False, soft_wrap=True)
+    with init_catalog(db, store, runs) as cat:
+        console.print(f"catalog ready: {shown(cat.url)}  (store: {cat.store.root.absolute()}, "
+                      f"runs: {cat.runs.absolute()})", highlight=False, soft_wrap=True)
 
 
 def _progress(total: int, what: str) -> Progress:

@@ -10,6 +10,7 @@ import typer
 
 from umat_al.cli import app
 from umat_al.cli._common import PRESET_HELP, JsonOption, console, err_console, user_errors
+from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS
 
 ModelOption = Annotated[Path, typer.Option("--model", help="Training run directory (umat-al train --out).")]
 
@@ -150,8 +151,6 @@ def _num(value, digits: int = 4) -> str:
 
 def _print_report(report: dict) -> None:
     from rich.table import Table
-
-    from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS
 
     test, levels = report["test"], report["trivial_levels"]
     table = Table(title=f"{report['n']} held-out materials, model step {report['model']['step']}")

@@ -16,14 +16,16 @@ A non-empty folder is written into only if it is a synth library made with the s
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from umat_al.errors import OutputNotEmpty
 from umat_al import io, mapio
+from umat_al.errors import OutputNotEmpty
 from umat_al.io import atomic, atomic_bytes, linear_to_srgb
 from umat_al.synth.heightfields import FAMILIES
 from umat_al.synth.materials import SynthMaterial, generate_material
@@ -126,9 +128,6 @@ def write_library(out: str | os.PathLike, *, n: int = 280, size: int = 256, seed
         results = map(_make, jobs)
         pool = None
     else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         pool = ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"))
         results = pool.map(_make, jobs, chunksize=4)
     try:
