@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy.special import stdtrit  # Student's t quantile; scipy.stats alone takes ~1.5 s to import
 
 from umat_al.errors import UmatError
 
@@ -74,7 +74,7 @@ class Calibration:
         """(low, high) of the `level` prediction interval of L_BRDF at σ_BRDF `sigma`."""
         x = np.asarray(sigma, dtype=np.float64)
         leverage = 1.0 / self.n + ((x - self.mean_x) ** 2 / self.sxx if self.b > 0 and self.sxx > 0 else 0.0)
-        half = stats.t.ppf(0.5 + self.level / 2, self.dof) * self.s * np.sqrt(1.0 + leverage)
+        half = stdtrit(self.dof, 0.5 + self.level / 2) * self.s * np.sqrt(1.0 + leverage)
         centre = self.a + self.b * x
         return np.exp(centre - half), np.exp(centre + half)
 
