@@ -116,6 +116,7 @@ def test_sigkill_during_scoring_leaves_no_duplicate_rows(lab):
         assert s.scalar(select(func.count()).select_from(Checkpoint)) == 1  # not retrained
 
 
+@pytest.mark.sqlite_only  # the fault and its repair are in the run folder, not the catalog
 def test_a_corrupt_checkpoint_is_moved_aside_and_the_model_retrained(lab):
     checkpoints = round_folder(lab, 1) / "model/checkpoints"
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "train:120"})
@@ -133,6 +134,7 @@ def test_a_corrupt_checkpoint_is_moved_aside_and_the_model_retrained(lab):
     assert len(moved) == 1 and (moved[0] / "checkpoints").is_dir()  # kept, not deleted
 
 
+@pytest.mark.sqlite_only  # the fault and its repair are in the run folder, not the catalog
 def test_a_model_missing_after_training_is_retrained_cleanly(lab):
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "score:120"})
     wait_for("the first batch of scores", lambda: n_scores(lab) >= 5, proc)

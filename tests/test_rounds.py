@@ -302,6 +302,7 @@ def test_a_round_with_too_few_validation_materials_says_it_cannot_calibrate(roun
     assert "Not calibrated: cannot calibrate" in (round_folder(cat, 1) / "report.html").read_text()
 
 
+@pytest.mark.sqlite_only  # what it checks is the fit on the model's validation materials, not the catalog
 def test_a_round_calibrates_sigma_on_its_validation_materials(tmp_path, library, backend):
     """With 4 validation materials the round fits the calibration on them (never on the test
     split), writes it beside its model, checks it on the test split, and `next`, the picks

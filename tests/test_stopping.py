@@ -247,6 +247,7 @@ def improvement(tmp_path_factory, library, backend) -> Path:
     return folder
 
 
+@pytest.mark.sqlite_only  # what it checks is the rule over four rounds' metrics; the stop's rows are checked on both backends by the target rule's tests
 def test_a_campaign_stops_by_its_improvement_rule_after_three_evaluated_rounds(improvement, tmp_path, backend):
     cat = clone(improvement, tmp_path, backend)
     assert [s[2:] for s in round_states(cat)] == [("done", 25.0), ("done", 25.0), ("done", 50.0), ("done", 75.0)]
