@@ -32,7 +32,7 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import get_campaign, is_cold_start, next_budget, pool
-from pipelines.formatting import dump_json, fmt, fmt_pct_change, pct_change, render_template
+from pipelines.formatting import dump_json, fmt, fmt_pct_change, is_number, pct_change, render_template
 from pipelines.round_metrics import FIRST_TEST_AT, behind_trivial, round_calibration
 from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
@@ -101,7 +101,7 @@ def _by_family(per_material: list[dict]) -> list[dict]:
         rows = groups[fam]
         entry: dict[str, Any] = {"family": fam, "n": len(rows)}
         for key in ("l_brdf", "angular_deg", "rough_l1", "spec_l1", "sigma_brdf"):
-            vals = [r[key] for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+            vals = [r[key] for r in rows if is_number(r.get(key))]
             entry[key] = statistics.fmean(vals) if vals else None
         out.append(entry)
     return out
@@ -300,8 +300,7 @@ def _reliability_figure(calibration: dict | None, per: list[dict]) -> str | None
     if not calibration or not calibration.get("fit") or not (calibration.get("test") or {}).get("n"):
         return None
     cal = Calibration.from_dict(calibration["fit"])
-    seen = [p["sigma_brdf"] for p in per + calibration["validation"] if isinstance(p.get("sigma_brdf"), (int, float))
-            and math.isfinite(p["sigma_brdf"])]
+    seen = [p["sigma_brdf"] for p in per + calibration["validation"] if is_number(p.get("sigma_brdf"))]
     pad = 0.1 * (max(seen) - min(seen)) + 1e-3
     sigma = np.linspace(min(seen) - pad, max(seen) + pad, 60)
     low, high = cal.interval(sigma)

@@ -13,7 +13,7 @@ import torch
 from catalog.models import Measurement, Score
 from pipelines.map_columns import measurement_columns, measurement_hashes, score_columns, score_sigmas
 from umat_al import mapio
-from umat_al.maps import CHANNELS, MAP_TAGS, MAPS, N_CHANNELS, SLICES, MapStack
+from umat_al.maps import CHANNELS, MAP_BY_NAME, MAP_TAGS, MAPS, N_CHANNELS, SLICES, MapStack
 from umat_al.model import build_generator
 from umat_al.strategies import STRATEGIES
 
@@ -90,3 +90,13 @@ def test_only_the_registry_and_the_catalog_spell_the_maps_columns():
             if pattern.search(line) and not line.lstrip().startswith("#"):
                 offenders.append(f"{rel}:{n}: {line.strip()}")
     assert not offenders, "\n".join(offenders)
+
+
+def test_each_map_encodes_into_the_unit_range_and_back():
+    rng = np.random.default_rng(0)
+    for m in MAPS:
+        arr = rng.uniform(-1.0 if m.vector else 0.0, 1.0, (m.channels, 4, 4))
+        encoded = m.encode(arr)
+        assert encoded.min() >= 0.0 and encoded.max() <= 1.0
+        assert np.allclose(m.decode(encoded), arr)
+    assert np.array_equal(MAP_BY_NAME["normals"].encode(np.array([-1.0, 0.0, 1.0])), [0.0, 0.5, 1.0])

@@ -171,7 +171,7 @@ def write_textures(folder: Path, swatch: Swatch) -> dict[str, Path]:
     if swatch.base_color.shape != maps.normals.shape:
         raise UmatError(f"{swatch.code}: scan is {swatch.base_color.shape[1:]} but its maps are {maps.size}")
     planes = {"basecolor": swatch.base_color,
-              **{m.tag: (arr + 1.0) / 2.0 if m.vector else arr for m, arr in maps.arrays()}}
+              **{m.tag: m.encode(arr) for m, arr in maps.arrays()}}
     folder.mkdir(parents=True, exist_ok=True)
     return {name: _write_png(folder / texture_name(swatch.code, name), arr, swatch, name, srgb=name == "basecolor")
             for name, arr in planes.items()}

@@ -100,7 +100,7 @@ def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapS
             raise BadMaps(f"{f}: is {arr.shape[2]}x{arr.shape[1]} but {files[0].name} is "
                           f"{arrays[0].shape[2]}x{arrays[0].shape[1]}")
     source = ", ".join(str(f) for f in files)
-    decoded = {m.name: 2.0 * arr - 1.0 if m.vector else arr for m, arr in zip(MAPS, arrays)}
+    decoded = {m.name: m.decode(arr) for m, arr in zip(MAPS, arrays)}
     return MapStack(**decoded).validate(source).normalised()
 
 
@@ -126,7 +126,7 @@ def write_maps(path: str | os.PathLike, stack: MapStack, *, half: bool = False) 
     fmt = FORMATS[suffix]
     written = []
     for target, (m, arr) in zip(_map_paths(path), stack.arrays()):
-        arr = np.clip((arr + 1.0) / 2.0, 0.0, 1.0) if m.vector else arr
+        arr = m.encode(arr)
         written.append(write_oiio(target, fmt, oiio_spec(arr, fmt, 16, data=True), quantise(arr, 16, fmt)))
     return written
 

@@ -44,6 +44,15 @@ class MapKind:
     def channel_names(self) -> tuple[str, ...]:
         return tuple(f"{self.tag}.{c}" for c in ("XYZ" if self.vector else "Y"))
 
+    def encode(self, arr: np.ndarray) -> np.ndarray:
+        """The map as an image in [0, 1] (8/16-bit files, textures, previews): a unit vector map
+        as (n + 1) / 2, clipped; a scalar map as it is."""
+        return np.clip((arr + 1.0) / 2.0, 0.0, 1.0) if self.vector else arr
+
+    def decode(self, arr: np.ndarray) -> np.ndarray:
+        """`encode` undone: a vector map's 2v − 1, a scalar map as it is."""
+        return 2.0 * arr - 1.0 if self.vector else arr
+
 
 MAPS = (
     MapKind("normals", 3, "normal", "sigma_normals", "normals_sha256"),

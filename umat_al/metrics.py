@@ -213,8 +213,6 @@ def artifacts(scan: torch.Tensor, pred: torch.Tensor, *, ppi: float | None = Non
 
 # --- the trivial predictor ---------------------------------------------------------------
 
-
-
 def trivial_maps(like: torch.Tensor, roughness: float, specular: float) -> torch.Tensor:
     """The trivial predictor's (5,H,W) stack, of the shape, float dtype and device of the stack
     `like`: flat normals (0, 0, 1), and `roughness` and `specular` everywhere."""

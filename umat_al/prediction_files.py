@@ -66,7 +66,7 @@ def save_prediction(model: torch.nn.Module, scan_path, out_dir, *, samples: int 
     files = [p.name for p in mapio.write_maps(out / "maps.exr", stack)]
     files.append(io.write_preview(out / "scan.png", scan.rgb, srgb=True).name)
     for m, arr in stack.arrays():
-        files.append(io.write_preview(out / f"{m.tag}.png", (arr + 1) / 2 if m.vector else arr, srgb=False).name)
+        files.append(io.write_preview(out / f"{m.tag}.png", m.encode(arr), srgb=False).name)
     scales = {}
     if pred.sigma is not None:
         for name, s in {**pred.sigma, "brdf": pred.sigma_brdf_map}.items():

@@ -1,11 +1,12 @@
 """Active-learning strategies: a table of scored candidates in, an ordering (with reasons) out.
 
 A strategy is a subclass of `Strategy` that overrides only `compute_score` (higher = measure
-sooner).  The cold start (`ColdStart`, a campaign's first pick, before any model exists) is one
-too: it orders the unscored candidates by a seeded random pick stratified by family.  The base class does the rest, the same way for every strategy: candidates whose
+sooner).  The base class does the rest, the same way for every strategy: candidates whose
 score is not finite (NaN, ±inf) go last, in code order, with a reason saying so; equal scores
 are ordered by code, so an ordering never depends on the table's row order; every pick gets
-a rank (1 = measure first) and a one-line reason.
+a rank (1 = measure first) and a one-line reason.  The cold start (`ColdStart`, a campaign's
+first pick, before any model exists) is one too: it orders the unscored candidates by a seeded
+random pick stratified by family.
 
     table = [Candidate("C001", "satin", sigma_brdf=-2.31, sigma={"normals": 0.04, ...}), ...]
     picks = get_strategy("sigma_brdf").select(table, k=5)
