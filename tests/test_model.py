@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -10,6 +11,8 @@ from torch import nn
 from umat_al.errors import UmatError, UnknownPreset
 from umat_al.model import PRESETS, Generator, build_discriminator, build_generator, describe, parameter_count
 from umat_al.model.blocks import CBAM, LinearAttention, MobileViTBlock, pad_to_multiple
+from umat_al.model.generator import normals_from_height
+from umat_al.synth.materials import normals_from_height as synth_normals
 
 
 @pytest.fixture
@@ -151,6 +154,51 @@ def test_every_generator_weight_gets_a_gradient(tiny):
     tiny(scans(1, 32, 32)).square().mean().backward()
     missing = [n for n, p in tiny.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert missing == []
+
+
+def test_normals_from_height_are_the_synthetic_surfaces_normals():
+    rng = np.random.default_rng(0)
+    height = (3 * rng.random((31, 40))).astype(np.float32)
+    ours = normals_from_height(torch.from_numpy(height)[None, None])[0].numpy()
+    np.testing.assert_allclose(ours, synth_normals(height), atol=1e-6)
+    rows, cols = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
+    ramp = normals_from_height((0.5 * cols - 0.25 * rows)[None, None])[0]  # rises right, falls down
+    expected = torch.tensor([-0.5, -0.25, 1.0]) / torch.tensor([-0.5, -0.25, 1.0]).norm()
+    assert torch.allclose(ramp, expected[:, None, None].expand(3, 8, 8), atol=1e-6)
+
+
+def test_height_normals_head_predicts_one_height_channel_and_valid_normals():
+    torch.manual_seed(0)
+    g = build_generator("tiny", height_normals=True).eval()
+    first = g.mlps[0].to_out
+    assert first.out_channels == 1 and g.mlps[1].to_out.out_channels == 1
+    x = scans()
+    with torch.no_grad():
+        out = g(x)
+        feats = g.trunk(x)
+        raw = g.mlps[0](feats[0])
+    assert out.shape == (2, 5, *x.shape[-2:])
+    assert torch.allclose(out[:, :3].norm(dim=1), torch.ones(()), atol=1e-5) and (out[:, 2] > 0).all()
+    assert torch.allclose(out[:, :3], normals_from_height(raw), atol=1e-6)
+    clone = Generator(**json.loads(json.dumps(g.config))).eval()
+    clone.load_state_dict(g.state_dict())
+    with torch.no_grad():
+        assert torch.equal(clone(x), out)
+
+
+@pytest.mark.parametrize("height_normals", [False, True])
+def test_heads_at_gives_the_full_heads_at_those_pixels(height_normals):
+    torch.manual_seed(0)
+    g = build_generator("tiny", height_normals=height_normals).eval()
+    x = scans(1, 37, 29)
+    index = torch.tensor([[0, 28, 36 * 29], [37 * 29 - 1, 5 * 29 + 7, 20 * 29 + 28]])  # corners, edges, inside
+    with torch.no_grad():
+        feats = g.trunk(x)
+        full = g.heads(feats).flatten(-2)[..., index.reshape(-1)].reshape(1, 5, *index.shape)
+        assert torch.allclose(g.heads_at(feats, index), full, atol=1e-6)
+        sampled = g.heads_at([f.expand(3, *f.shape[1:]) for f in feats], index, sample=True)
+    assert sampled.shape == (3, 5, *index.shape) and not torch.equal(sampled[0], sampled[1])
+    assert torch.allclose(sampled[:, :3].norm(dim=1), torch.ones(()), atol=1e-5)
 
 
 @pytest.mark.parametrize("shape", [(2, 1, 64, 64), (2, 3, 64), (3, 64, 64)])

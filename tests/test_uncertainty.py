@@ -10,9 +10,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from umat_al.model import build_generator
 from umat_al.render import LIGHT_VIEW_PAIRS, brdf_grey, light_cosine
-from umat_al.uncertainty import (EPS, McPrediction, mc_predict, mc_predict_naive, sigma_brdf, sigma_maps,
-                                 stratified_pixels)
+from umat_al.uncertainty import (EPS, McPrediction, gather_pixels, mc_predict, mc_predict_naive, sigma_brdf,
+                                 sigma_maps, stratified_pixels)
 
 
 class TinySampler(nn.Module):
@@ -269,3 +270,18 @@ def test_normals_facing_away_from_a_light_stay_finite():
     samples[:2, :3, 0, 0] = -LIGHT_VIEW_PAIRS[20, 0]
     value, pixel_map = sigma_brdf(samples)
     assert torch.isfinite(pixel_map).all() and math.isfinite(value)
+
+
+def test_mc_on_a_pixel_grid_works_for_height_field_normals():
+    """Height-field normals are not pixel-wise (a normal is its neighbours' height difference):
+    the grid path runs the generator's heads_at, whose deterministic maps match the full image's,
+    and whose σ on the grid is the full-image σ's at those pixels in distribution (close means)."""
+    torch.manual_seed(0)
+    model = build_generator("tiny", height_normals=True, p_drop=0.3)
+    x = scan(48)
+    grid = mc_predict(model, x, samples=64, seed=0, pixels=256)
+    full = mc_predict(model, x, samples=64, seed=0)
+    at = gather_pixels(full.sigma_maps["normals"], grid.pixel_index)
+    assert grid.sigma_maps["normals"].shape == grid.pixel_index.shape
+    assert float(grid.sigma_maps["normals"].mean()) == pytest.approx(float(at.mean()), rel=0.1)
+    assert float(at.mean()) > 0

@@ -29,6 +29,7 @@ for ranking a pool, and the pixel map at the grid's reduced resolution.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Iterator
@@ -62,6 +63,10 @@ class Sampler(Protocol):
     def trunk(self, x: torch.Tensor) -> list[torch.Tensor]: ...
 
     def heads(self, feats: list[torch.Tensor], *, sample: bool) -> torch.Tensor: ...
+
+    # Optional: heads_at(feats, index, *, sample) -> the maps at the flat pixels `index` only, for
+    # heads that are not pixel-wise (the generator's height-field normals); without it the heads
+    # must be pixel-wise and run on features gathered at `index`.
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,8 +253,8 @@ def _summarise(prediction: torch.Tensor, draws: torch.Tensor, index: torch.Tenso
         timings={**times, "sigma": end - t0, "total": end - start})
 
 
-def _check_pixelwise(model: Sampler, feats: list[torch.Tensor], expected: torch.Tensor) -> None:
-    got = model.heads(feats, sample=False)[0]
+def _check_pixelwise(heads, feats: list[torch.Tensor], expected: torch.Tensor) -> None:
+    got = heads(feats, sample=False)[0]
     worst = float((got - expected).abs().max())
     if worst > _PIXELWISE_ATOL:
         raise ValueError(f"mc_predict(pixels=...): the model's heads are not pixel-wise (a pixel's output depends "
@@ -279,21 +284,27 @@ def mc_predict(model: Sampler, x: torch.Tensor, *, samples: int = SAMPLES, chunk
         feats = model.trunk(x)
         prediction = model.heads(feats, sample=False)[0]
         t_trunk = _clock(x.device)
+        heads = model.heads
         if index is None and pixels is not None and pixels < height * width:
             index = stratified_pixels(height, width, pixels, seed=pixel_seed)
         if index is not None:
             if index.ndim != 2 or index.numel() < 1:
                 raise ValueError(f"mc_predict: index must be (gh, gw) with at least one pixel, "
                                  f"got {tuple(index.shape)}")
-            feats = [gather_pixels(f, index) for f in feats]
-            _check_pixelwise(model, feats, gather_pixels(prediction, index))
+            at = getattr(model, "heads_at", None)
+            if at is None:  # pixel-wise heads: their inputs are gathered once
+                feats = [gather_pixels(f, index) for f in feats]
+            else:  # heads that read a pixel's neighbours too (normals from a height field)
+                heads = functools.partial(at, index=index)
+            _check_pixelwise(heads, feats, gather_pixels(prediction, index))
         if chunk is None:
-            per_sample = 8 * sum(f[0].numel() * f.element_size() for f in feats)
+            pixels_run = height * width if index is None else index.numel()
+            per_sample = 8 * sum(f.shape[1] * pixels_run * f.element_size() for f in feats)
             chunk = max(1, min(samples, HEAD_BYTES // max(per_sample, 1)))
         draws = None
         for first in range(0, samples, chunk):
             k = min(chunk, samples - first)
-            out = model.heads([f.expand(k, *f.shape[1:]) for f in feats], sample=True)
+            out = heads([f.expand(k, *f.shape[1:]) for f in feats], sample=True)
             if draws is None:
                 draws = out.new_empty(samples, *out.shape[1:])
             draws[first:first + k] = out

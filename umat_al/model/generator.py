@@ -15,6 +15,11 @@ decoder feeds all three heads (a third of the decoders' cost; the paper has one 
 
 Normals leave as (x, y, softplus(z)) / |·|: unit length and z > 0 by construction, smooth
 everywhere (an abs() would have a kink at z = 0, a clamp would have no gradient below it).
+With `height_normals` the normals' head predicts a height field h (px) instead, and the normals
+are its surface's, (-dh/dx, dh/drow, 1) / |·| (`normals_from_height`): a physical surface's
+normals are the gradient of its height, so n_x and n_y are tied together through h.  That
+matters under a flatbed's lamp, which lights along +Y: shading shows how a normal leans up or
+down the image, and says almost nothing of its x-component, which the head must otherwise guess.
 """
 
 from __future__ import annotations
@@ -120,6 +125,19 @@ class HeadEnsemble(nn.Module):
         return outs[pick, torch.arange(h.shape[0], device=h.device)]
 
 
+def _gather(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B,C,H,W) -> (B,C,*index.shape): the pixels at the flat indices `index` (into H×W)."""
+    return t.flatten(-2)[..., index.reshape(-1)].reshape(*t.shape[:-2], *index.shape)
+
+
+def normals_from_height(height: torch.Tensor) -> torch.Tensor:
+    """(B,1,H,W) height in px -> unit normals (B,3,H,W) of that surface, by central differences
+    (one-sided at the border, as numpy.gradient): (-dh/dcol, dh/drow, 1) / |·|, +Y up the image."""
+    d_row, d_col = torch.gradient(height[:, 0], dim=(-2, -1))
+    n = torch.stack([-d_col, d_row, torch.ones_like(d_row)], dim=1)
+    return n / n.norm(dim=1, keepdim=True)
+
+
 def to_normals(raw: torch.Tensor) -> torch.Tensor:
     """(B,3,H,W) raw -> unit normals with z > 0: (x, y, softplus(z)) / |·|."""
     n = torch.cat([raw[:, :2], F.softplus(raw[:, 2:3])], dim=1)
@@ -138,7 +156,8 @@ class Generator(nn.Module):
                  groups: int = 8, attn_heads: int = 2, attn_dim_head: int = 16, attn_tokens: int = 8,
                  vit_dim: int = 64, vit_depth: int = 2, vit_heads: int = 2, vit_dim_head: int = 32,
                  vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2,
-                 head_count: int = 1, shared_decoder: bool = False, attention: bool = True):
+                 head_count: int = 1, shared_decoder: bool = False, attention: bool = True,
+                 height_normals: bool = False):
         super().__init__()
         widths = tuple(int(w) for w in widths)
         if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0 or head_count < 1:
@@ -149,7 +168,8 @@ class Generator(nn.Module):
             attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit_dim=vit_dim, vit_depth=vit_depth,
             vit_heads=vit_heads, vit_dim_head=vit_dim_head, vit_patch=vit_patch, head_hidden=head_hidden,
             head_layers=head_layers, p_drop=p_drop, head_count=head_count, shared_decoder=shared_decoder,
-            attention=attention)
+            attention=attention, height_normals=bool(height_normals))
+        self.height_normals = bool(height_normals)
         self.p_drop = p_drop
         self.in_channels = in_channels
         self.multiple = 2 ** (len(widths) - 1) * vit_patch
@@ -160,8 +180,9 @@ class Generator(nn.Module):
         self.decoders = nn.ModuleList(Decoder(widths=widths, blocks=blocks, groups=groups)
                                       for _ in MAPS[:1 if shared_decoder else None])
         head = dict(hidden=head_hidden, layers=head_layers, p_drop=p_drop)
-        self.mlps = nn.ModuleList(Head(widths[0], m.channels, **head) if head_count == 1 else
-                                  HeadEnsemble(head_count, widths[0], m.channels, **head) for m in MAPS)
+        outs = [1 if m.vector and self.height_normals else m.channels for m in MAPS]
+        self.mlps = nn.ModuleList(Head(widths[0], out, **head) if head_count == 1 else
+                                  HeadEnsemble(head_count, widths[0], out, **head) for out in outs)
 
     @property
     def embed_dim(self) -> int:
@@ -179,10 +200,37 @@ class Generator(nn.Module):
         feats = [decoder(skips, h)[..., :height, :width] for decoder in self.decoders]
         return feats * len(MAPS) if len(feats) == 1 else feats
 
+    def _finish(self, vector: bool, raw: torch.Tensor) -> torch.Tensor:
+        if not vector:
+            return torch.sigmoid(raw)
+        return normals_from_height(raw) if self.height_normals else to_normals(raw)
+
     def heads(self, feats: list[torch.Tensor], *, sample: bool = False) -> torch.Tensor:
         """Trunk features -> maps (B,5,H,W); dropout in the MLPs iff `sample`."""
-        outs = (head(f, sample=sample) for head, f in zip(self.mlps, feats))
-        return torch.cat([to_normals(o) if m.vector else torch.sigmoid(o) for m, o in zip(MAPS, outs)], dim=1)
+        return torch.cat([self._finish(m.vector, head(f, sample=sample))
+                          for m, head, f in zip(MAPS, self.mlps, feats)], dim=1)
+
+    def heads_at(self, feats: list[torch.Tensor], index: torch.Tensor, *, sample: bool = False) -> torch.Tensor:
+        """The maps (B,5,gh,gw) at the flat pixel `index` (gh,gw) of full-size trunk features, as
+        `heads(feats)` gives them there, the heads run on those pixels only (MC Dropout's grid).
+        A height-field normal is its four neighbours' height differences: the normals' head runs
+        on those neighbours, differenced as `normals_from_height` does (one-sided at the border)."""
+        height, width = feats[0].shape[-2:]
+        outs = []
+        for m, head, f in zip(MAPS, self.mlps, feats):
+            if not (m.vector and self.height_normals):
+                outs.append(self._finish(m.vector, head(_gather(f, index), sample=sample)))
+                continue
+            rows, cols = index // width, index % width
+            up, down = (rows + 1).clamp(max=height - 1), (rows - 1).clamp(min=0)
+            right, left = (cols + 1).clamp(max=width - 1), (cols - 1).clamp(min=0)
+            stencil = torch.cat([up * width + cols, down * width + cols, rows * width + right, rows * width + left])
+            h = head(_gather(f, stencil), sample=sample).unflatten(-2, (4, index.shape[0]))[:, 0]  # (B,4,gh,gw)
+            d_row = (h[:, 0] - h[:, 1]) / (up - down).clamp_min(1)
+            d_col = (h[:, 2] - h[:, 3]) / (right - left).clamp_min(1)
+            n = torch.stack([-d_col, d_row, torch.ones_like(d_row)], dim=1)
+            outs.append(n / n.norm(dim=1, keepdim=True))
+        return torch.cat(outs, dim=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Maps (B,5,H,W); dropout active in train mode (regular dropout training), off in eval mode."""
