@@ -35,7 +35,7 @@ from catalog.models import Campaign
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
 from pipelines.formatting import fmt
-from pipelines.recipe import parse_settings, round_training, setting
+from pipelines.recipe import AT_CREATION, parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
 from umat_al.strategies import Candidate, stratified_random
@@ -85,7 +85,7 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     calibration's coverage to one written before the bench measured it)."""
     result, run = out / f"{share:g}-seed{seed}.json", out / f"{share:g}-seed{seed}"
     camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
-                    settings={"samples": args.samples, **args.settings})
+                    settings={"samples": args.samples, **AT_CREATION, **args.settings})
     measured = subset(pool, share, seed)
     if result.is_file():
         row = json.loads(result.read_text())

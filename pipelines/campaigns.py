@@ -27,7 +27,7 @@ from catalog.db import Catalog
 from catalog.errors import CatalogConflict
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
 from catalog.names import check_campaign_name
-from pipelines.recipe import check_settings, setting
+from pipelines.recipe import AT_CREATION, check_settings, setting
 from pipelines.stopping import describe as describe_rule
 from umat_al.errors import UmatError
 from umat_al.sizes import PRESETS
@@ -138,7 +138,8 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = DEFAULT_STRATEGY
             raise CatalogConflict(f"a campaign named {name!r} already exists; pick another name "
                                   f"(`umat-al campaign list` shows them)")
         camp = Campaign(name=name, strategy=strategy, budgets=budgets, preset=preset, steps=steps,
-                        seed=seed, warm_start=warm_start, settings={"labels": labels, **(settings or {})})
+                        seed=seed, warm_start=warm_start,
+                        settings={"labels": labels, **AT_CREATION, **(settings or {})})
         tx.session.add(camp)
         tx.session.flush()
         tx.event("campaign.create", name, strategy=strategy, budgets=budgets, preset=preset, steps=steps,

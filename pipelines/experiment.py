@@ -50,6 +50,7 @@ from pipelines.campaigns import (DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS,
                                  is_finished)
 from pipelines.comparison import Unit, write_report
 from pipelines.importing import import_measurements, import_scans
+from pipelines.recipe import AT_CREATION
 from pipelines.rounds import run as run_rounds
 from pipelines.simulate_lab import simulate_lab
 from umat_al.errors import BadManifest, UmatError
@@ -261,6 +262,8 @@ def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
         settings[EXPERIMENT_KEY] = want["settings"][EXPERIMENT_KEY]  # made before seeds were recorded
     for key, value in CAMPAIGN_SETTINGS.items():  # made before the stopping rule: never judged by it
         settings.setdefault(key, value)
+    for key in AT_CREATION.keys() - want["settings"].keys():  # what its creation recorded unasked: not
+        settings.pop(key, None)                              # the experiment's choice (DEFAULTS before)
     return {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset, "steps": camp.steps,
             "seed": camp.seed, "settings": settings}
 

@@ -210,9 +210,11 @@ def sigma_maps(samples: torch.Tensor) -> dict[str, torch.Tensor]:
 
 @contextmanager
 def _inference(model: Sampler, seed: int | None, device: torch.device) -> Iterator[None]:
-    """no_grad + eval mode (restored after) + an RNG forked and seeded when `seed` is given."""
+    """no_grad + eval mode (restored after) + an RNG forked and seeded when `seed` is given.
+    A model already in eval mode is left alone (switching walks every submodule: ~4 ms for the
+    tiny preset, paid per tile when a scan is predicted tile by tile)."""
     was_training = getattr(model, "training", False)
-    if hasattr(model, "eval"):
+    if was_training:
         model.eval()
     devices = [device] if device.type == "cuda" else []
     fork = torch.random.fork_rng(devices=devices) if seed is not None else nullcontext()
@@ -222,8 +224,8 @@ def _inference(model: Sampler, seed: int | None, device: torch.device) -> Iterat
                 torch.manual_seed(seed)
             yield
     finally:
-        if hasattr(model, "train"):
-            model.train(was_training)
+        if was_training:
+            model.train(True)
 
 
 def _as_batch(x: torch.Tensor) -> torch.Tensor:
