@@ -17,7 +17,7 @@ from sqlalchemy import func, select
 from catalog.db import init_catalog
 from catalog.models import Campaign, Event, Round
 from pipelines.campaigns import create_campaign
-from pipelines.recipe import DEFAULTS
+from pipelines.recipe import AT_CREATION, DEFAULTS
 from pipelines.stopping import (Evaluated, decide, improvement_rule, judge, relative_improvement, stop_index,
                                 target_rule, would_stop)
 from test_rounds import cli, clone, counts, make_lab, round_folder, round_states, selections
@@ -146,8 +146,8 @@ def test_the_thresholds_are_campaign_settings_and_create_says_the_rule(catalog):
     assert r.exit_code == 0 and "never stops before its last budget" in r.output, r.output
     with catalog.session() as s:
         settings = dict(s.execute(select(Campaign.name, Campaign.settings)).all())
-    assert settings["lab"] == {"labels": "catalog", "target_lbrdf": 0.2, "min_improvement": 0.05}
-    assert settings["free"] == {"labels": "catalog", "stopping": False}
+    assert settings["lab"] == {"labels": "catalog", **AT_CREATION, "target_lbrdf": 0.2, "min_improvement": 0.05}
+    assert settings["free"] == {"labels": "catalog", **AT_CREATION, "stopping": False}
 
 
 # --- a campaign that stops by its target -----------------------------------------------------------
