@@ -51,7 +51,7 @@ from pipelines.campaigns import (DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS,
 from pipelines.comparison import Unit, write_report
 from pipelines.importing import import_measurements, import_scans
 from pipelines.recipe import AT_CREATION
-from pipelines.rounds import run as run_rounds
+from pipelines.rounds import extend as extend_campaign, run as run_rounds
 from pipelines.simulate_lab import simulate_lab
 from umat_al.errors import BadManifest, UmatError
 from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES, check_campaign_strategy
@@ -268,6 +268,12 @@ def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
             "seed": camp.seed, "settings": settings}
 
 
+def _extends(have: dict[str, Any], want: dict[str, Any]) -> bool:
+    """Whether `want` is `have` with budgets added after its last: the experiment carried further."""
+    old, new = have["budgets"], want["budgets"]
+    return len(new) > len(old) and new[:len(old)] == old and {**have, "budgets": new} == want
+
+
 def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) -> list[Unit]:
     """One campaign per (strategy, seed), created or (when re-run) checked to be the same experiment."""
     _check_seeds_unchanged(cat, config)
@@ -285,6 +291,10 @@ def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) 
                                       EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]},
                             actor="experiment")
             log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})")
+        elif _extends(have, want) and strategy == unit.strategy:
+            more = want["budgets"][len(have["budgets"]):]
+            log(extend_campaign(cat, unit.campaign, more, actor="experiment"))
+            _record_campaign_settings(cat, unit.campaign)
         elif have != want or strategy != unit.strategy:
             differ = ", ".join(f"{k} {have[k]} (asked: {want[k]})" for k in want if have[k] != want[k])
             raise ExperimentMismatch(f"campaign {unit.campaign} exists with other settings: {differ or strategy}; "

@@ -38,8 +38,8 @@ from sqlalchemy import select, update
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines import jobs, lease as leases, stopping
-from pipelines.campaigns import (current_round, get_campaign, is_cold_start, is_final, is_finished, next_budget, pool,
-                                 stop_of, stop_rule, target_count)
+from pipelines.campaigns import (check_budgets, current_round, get_campaign, is_cold_start, is_final, is_finished,
+                                 next_budget, pool, stop_of, stop_rule, target_count)
 from pipelines.formatting import json_safe
 from pipelines.recipe import setting
 from pipelines.report import write_round_report
@@ -314,6 +314,47 @@ def worklist(cat: Catalog, campaign: str | None = None, *, k: int | None = None)
             items.append(WorkItem(code, fam, sel.rank, value, sel.reason, str(thumb) if thumb.is_file() else None,
                                   index, *expected_error(calibrations[rid], value)))
         return camp.name, items[:k] if k is not None else items
+
+
+def extend(cat: Catalog, campaign: str, budgets: list[float], *, holder: str | None = None,
+           actor: str = "cli") -> str:
+    """Append `budgets` to a campaign's schedule, under its lease (CampaignBusy while a run holds it).
+
+    A campaign whose final round is done goes on: that round has scored the unmeasured pool
+    already, so it goes back to selecting and picks for the first new budget at the next
+    `round run` (its report, written without picks, is dropped to be written again with them).
+    Refused, with nothing changed: budgets that do not all lie above the schedule's last, and a
+    campaign its stopping rule stopped.  Returns what was done."""
+    if not budgets:
+        raise UmatError("give the budgets to add, e.g. --budgets 40,60")
+    with cat.session() as s:
+        name = get_campaign(s, campaign).name
+    with leases.acquire(cat, name, holder=holder) as lease:
+        with cat.transaction(actor=actor) as tx:
+            lease.fence(tx.session)
+            camp = tx.session.get(Campaign, lease.campaign_id)
+            old = [float(b) for b in camp.budgets]
+            try:
+                new = check_budgets(old + [float(b) for b in budgets])
+            except UmatError as e:
+                raise type(e)(f"campaign {name} (budgets {','.join(f'{b:g}' for b in old)}): {e}") from None
+            rnd = current_round(tx.session, camp)
+            stop = stop_of(rnd)
+            if stop is not None:
+                raise UmatError(f"campaign {name} was stopped by its stopping rule at round {stop['round']} "
+                                f"({stop.get('why')}); make a new campaign to measure more")
+            reopen = rnd is not None and rnd.state == "done" and is_final(camp, rnd)
+            camp.budgets = new
+            tx.event("campaign.extend", name, budgets=new, previous=old)
+            if reopen:
+                rnd.state, rnd.finished_at = "selecting", None
+                tx.event("round.state", f"{name}/{rnd.index}", state="selecting", extended=True)
+        shown = ",".join(f"{b:g}" for b in new)
+        if not reopen:
+            return f"campaign {name}: budgets {shown}"
+        (round_dir(cat, name, rnd.index) / "report.json").unlink(missing_ok=True)
+        return (f"campaign {name}: budgets {shown}; round {rnd.index} picks for {min(budgets):g}% at the next "
+                f"`umat-al round run`")
 
 
 def skip(cat: Catalog, code: str, *, reason: str, campaign: str | None = None, actor: str = "cli") -> str:

@@ -520,6 +520,27 @@ def test_the_tiles_a_campaign_recorded_at_creation_are_compared_only_when_asked(
         cat.close()
 
 
+def test_an_experiment_asked_for_more_budgets_extends_its_campaigns(tmp_path):
+    """Run again with budgets added after the last, an experiment carries its campaigns further
+    (`pipelines.rounds.extend`); any other change of the schedule is refused."""
+    cat = init_catalog(str(tmp_path / "more.db"))
+    try:
+        config = ExperimentConfig(library=tmp_path, strategies=["sigma_brdf", "random"], budgets=[10, 20],
+                                  preset="tiny", steps=10, seed=3, name="m", settings={"samples": 4})
+        _campaigns(cat, config, 10, log=lambda _: None)
+        said = []
+        more = ExperimentConfig(**{**config.__dict__, "budgets": [10, 20, 40]})
+        assert len(_campaigns(cat, more, 10, log=said.append)) == 2
+        assert said == ["campaign m-sigma_brdf: budgets 10,20,40", "campaign m-random: budgets 10,20,40"]
+        with cat.session() as s:
+            assert [_campaign(s, n).budgets for n in ("m-sigma_brdf", "m-random")] == [[10, 20, 40]] * 2
+        for budgets in ([10, 30, 40], [10, 20]):
+            with pytest.raises(ExperimentMismatch, match="budgets"):
+                _campaigns(cat, ExperimentConfig(**{**config.__dict__, "budgets": budgets}), 10, log=lambda _: None)
+    finally:
+        cat.close()
+
+
 # --- the statistics, on made-up rounds ---------------------------------------------------------------
 
 def _point(seed: int, budget: float, train_set: str, per_material: dict[str, dict] | None = None, **test):

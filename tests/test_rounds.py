@@ -233,6 +233,40 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
     assert st["campaign_done"] is True and st["state"] == "done"
 
 
+def test_extending_a_done_campaign_picks_from_its_last_scores_and_goes_on(tmp_path, library, backend):
+    """`campaign extend`: the final round (done, its pool scored) goes back to selecting, picks for
+    the new budget from the scores it has (none scored again), and the campaign runs on to it."""
+    cat = make_lab(tmp_path, library, backend, budgets=(25, 50))
+    drive(cat, library)
+    assert round_states(cat)[-1] == (2, "sigma_brdf", "done", 50.0)
+    report = round_folder(cat, 2) / "report.json"
+    with cat.session() as s:
+        scored = {(sc.scan_id, sc.sigma_brdf) for sc in s.get(Round, _round_id(s, 2)).scores}
+    assert report.is_file() and len(scored) == 12
+    bad = cli(cat, "campaign", "extend", "lab", "--budgets", "40")
+    assert bad.exit_code == 2 and "not strictly increasing (50 then 40)" in bad.output
+    assert round_states(cat)[-1] == (2, "sigma_brdf", "done", 50.0)  # nothing changed
+    r = cli(cat, "campaign", "extend", "lab", "--budgets", "100")
+    assert r.exit_code == 0 and "round 2 picks for 100%" in r.output, r.output
+    assert round_states(cat)[-1] == (2, "sigma_brdf", "selecting", 50.0) and not report.exists()
+    outputs = drive(cat, library)
+    assert "scored" not in outputs[0].split("requested")[0]  # it picked from the scores it had
+    assert round_states(cat)[-2:] == [(2, "sigma_brdf", "done", 50.0), (3, "sigma_brdf", "done", 100.0)]
+    with cat.session() as s:
+        rnd = s.get(Round, _round_id(s, 2))
+        assert {(sc.scan_id, sc.sigma_brdf) for sc in rnd.scores} == scored
+        picks = sorted(rnd.selections, key=lambda sel: sel.rank)
+        by_sigma = sorted(rnd.scores, key=lambda sc: -sc.sigma_brdf)
+        assert [sel.material_id for sel in picks] == [sc.scan.material_id for sc in by_sigma][:len(picks)]
+        assert len(picks) == 12
+        events = list(s.scalars(select(Event.kind).where(Event.kind == "campaign.extend")))
+    assert events == ["campaign.extend"] and report.is_file()
+
+
+def _round_id(s, index: int) -> int:
+    return s.scalar(select(Round.id).where(Round.index == index))
+
+
 @pytest.fixture(scope="module")
 def round1(tmp_path_factory, library, backend) -> Path:
     """A lab whose round 1 (trained on the 6 cold-start picks) awaits its 6 requests."""

@@ -119,6 +119,27 @@ def _with_options(settings: dict, **options: float | None) -> dict:
     return settings
 
 
+@campaigns.command("extend")
+@user_errors
+def campaign_extend(
+    name: Annotated[str, typer.Argument(help="The campaign.")],
+    budgets: Annotated[str, typer.Option("--budgets", help="Budgets to add after the last one, in % "
+                                         "(e.g. 40,60).")],
+    db: DbOption = None, store: StoreOption = None,
+) -> None:
+    """Add budgets to a campaign's schedule; a finished campaign goes on from its last round, which
+    picks for the first new budget at the next `round run` (its scores are kept).
+
+    Example: umat-al campaign extend lab --budgets 40,60
+    """
+    from catalog.db import open_catalog
+    from pipelines.campaigns import parse_budgets
+    from pipelines.rounds import extend
+
+    with open_catalog(db, store) as cat:
+        _say(extend(cat, name, parse_budgets(budgets)))
+
+
 @campaigns.command("list")
 @user_errors
 def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
