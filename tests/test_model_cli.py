@@ -83,20 +83,6 @@ def test_predict_writes_maps_sigma_renders_and_result(run, library, tmp_path):
     assert maps.size == (64, 64)
 
 
-def test_predict_tiles_as_the_model_was_trained_unless_told(run, library, tmp_path):
-    """Without --tile a model predicts in tiles of its training crop (32 here) overlapping by a
-    quarter, what a round predicts with; a run that does not say falls back to 512."""
-    scan = sorted((library / "scans").glob("*.tif"))[0]
-    r = cli("predict", scan, "--model", run, "--out", tmp_path / "a", "--samples", "0", "--json")
-    assert r.exit_code == 0, r.output
-    assert (json.loads(r.output)[0]["tile"], json.loads(r.output)[0]["overlap"]) == (32, 8)
-    r = cli("predict", scan, "--model", run, "--out", tmp_path / "b", "--samples", "0", "--tile", "48", "--json")
-    assert (json.loads(r.output)[0]["tile"], json.loads(r.output)[0]["overlap"]) == (48, 12)
-    from umat_al.train import training_crop
-
-    assert training_crop(run) == 32 and training_crop(tmp_path) is None
-
-
 def test_predict_reads_sigma_through_the_calibration_beside_the_model(run, library, tmp_path):
     """A round's model folder holds calibration.json (pipelines.evaluation.calibrate): predict
     gives the expected L_BRDF and its interval with it, and nothing without it."""

@@ -198,17 +198,6 @@ def _describe(pairs: Sequence[Pair]) -> list[dict[str, str]]:
              "maps": str(Path(p.maps).resolve())} for p in pairs]
 
 
-def training_crop(run_dir: str | Path) -> int | None:
-    """The side of the crops a run trained on (its config.json), None where it does not say: the
-    tile its model predicts best in, since GroupNorm then sees the statistics it learned
-    (docs/learning.md)."""
-    try:
-        patch = json.loads((Path(run_dir) / "config.json").read_text())["train"]["patch"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return int(patch) if isinstance(patch, int) and not isinstance(patch, bool) and patch >= 16 else None
-
-
 def _prepare_run(out: Path, config: TrainConfig, data: dict, *, resume: bool) -> checkpoint.Checkpoint | None:
     """Create or check the run directory; return the checkpoint to resume from (or None)."""
     cfg_file = out / "config.json"

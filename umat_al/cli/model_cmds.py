@@ -13,17 +13,6 @@ from umat_al.cli._common import PRESET_HELP, JsonOption, console, err_console, u
 from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS
 
 ModelOption = Annotated[Path, typer.Option("--model", help="Training run directory (umat-al train --out).")]
-TILE_HELP = "Tile side, px (default: the model's training crop, else 512; memory grows with it)."
-OVERLAP_HELP = "Tile overlap, px (default: a quarter of the tile)."
-
-
-def _tiles(model: Path, tile: int | None, overlap: int | None) -> tuple[int, int]:
-    """The tile and overlap a model predicts with: as given, else its training crop's side (what a
-    round predicts with) and a quarter of that."""
-    from umat_al.train import training_crop
-
-    tile = tile or training_crop(model) or 512
-    return tile, tile // 4 if overlap is None else overlap
 
 
 @app.command()
@@ -79,8 +68,8 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
             model: ModelOption,
             out: Annotated[Path, typer.Option("--out", help="Folder for the results, one sub-folder per scan.")],
             samples: Annotated[int, typer.Option(min=0, help="MC-Dropout samples for σ (0: maps only).")] = 20,
-            tile: Annotated[Optional[int], typer.Option(min=16, help=TILE_HELP)] = None,
-            overlap: Annotated[Optional[int], typer.Option(min=0, help=OVERLAP_HELP)] = None,
+            tile: Annotated[int, typer.Option(min=16, help="Tile side, px (memory grows with it).")] = 512,
+            overlap: Annotated[int, typer.Option(min=0, help="Tile overlap, px.")] = 64,
             json_out: JsonOption = False) -> None:
     """Predict maps, σ maps, σ_BRDF and three re-renders for each scan; with a round's model (its
     run folder holds the calibration of σ_BRDF), the expected L_BRDF and its 80% interval too.
@@ -102,7 +91,6 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
         raise UmatError(f"no such scan file: {', '.join(missing)}")
     folders = {path: safe_child(out, path.stem) for path in scans}  # "...png" would write into out/..
     generator = load_generator(model)
-    tile, overlap = _tiles(model, tile, overlap)
     cal = calibration.read(model / CALIBRATION)
     results = []
     for path in scans:
@@ -126,7 +114,7 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
                  "--codes-file", help="Evaluate these codes (one per line) instead of the run's held-out "
                                       "codes; none may have been trained on.")] = None,
              samples: Annotated[int, typer.Option(min=2, help="MC-Dropout samples for σ_BRDF.")] = 20,
-             tile: Annotated[Optional[int], typer.Option(min=16, help=TILE_HELP)] = None,
+             tile: Annotated[int, typer.Option(min=16, help="Tile side, px.")] = 512,
              json_out: JsonOption = False) -> None:
     """Table-2 metrics and artifact rate on held-out materials, beside the trivial predictor's (flat
     normals, the training materials' mean roughness and specular) with the skill 1 − metric/trivial;
@@ -148,8 +136,7 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
         err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}{flat}, "
                           f"σ_BRDF {row['sigma_brdf']:.3f}", highlight=False)
 
-    tile, overlap = _tiles(model, tile, None)
-    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, overlap=overlap, trivial=trivial,
+    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, trivial=trivial,
                             progress=None if json_out else show)
     report["model"] = generator.checkpoint
     if json_out:
