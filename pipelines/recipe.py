@@ -30,13 +30,14 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
                             "strategy_params": {},
                             "train": {}}
-#: What a campaign records in its settings when it is created, unless given: how its rounds predict
-#: (evaluation, scoring, previews).  Kept with the campaign, a later change here cannot change how a
-#: running campaign's later rounds are evaluated; campaigns made before these were recorded have
-#: none of them and keep DEFAULTS' 256/32.  Tiles of the training crop's side (64², 16 px of
-#: overlap): GroupNorm then sees the statistics the model learned on, −0.5° angular error on every
-#: model measured, for ~1.4× the σ time (docs/learning.md, bench/tile_size.py).
-AT_CREATION: dict[str, Any] = {"tile": 64, "overlap": 16}
+#: What a campaign records in its settings when it is created, unless given: the tiles its rounds
+#: predict in (evaluation, scoring, previews).  Kept with the campaign, a later change here cannot
+#: change how a running campaign's rounds are evaluated and scored, nor put its σ_BRDF out of the
+#: calibration its earlier rounds fitted; campaigns made before these were recorded have none and
+#: read DEFAULTS' (the same values).  64² tiles (the training crop) make the maps better (−0.5°
+#: angular error on every model measured) but σ_BRDF track the error worse (Pearson −0.15 on
+#: average over the lab mix's 20% models): docs/learning.md, bench/tile_size.py --sigma.
+AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
 #: (`umat_al.losses.render_loss`, what the maps are judged by, on 10 of its 50 light-view pairs

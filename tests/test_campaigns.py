@@ -52,7 +52,7 @@ def test_create_with_every_option(catalog):
         c = s.scalar(select(Campaign))
     assert (c.strategy, c.budgets, c.preset, c.steps, c.seed, c.warm_start) == \
            ("random", [25, 50, 100], "tiny", 20, 7, True)
-    assert c.settings == {"labels": "campaign", "samples": 4, "train": {"batch": 2}, "tile": 64, "overlap": 16}
+    assert c.settings == {"labels": "campaign", "samples": 4, "train": {"batch": 2}, "tile": 256, "overlap": 32}
 
 
 def test_a_campaign_keeps_the_tiles_of_its_creation(catalog, monkeypatch):
@@ -66,8 +66,8 @@ def test_a_campaign_keeps_the_tiles_of_its_creation(catalog, monkeypatch):
     with catalog.session() as s:
         now, mine = (s.scalar(select(Campaign).where(Campaign.name == n)) for n in ("now", "mine"))
         old = Campaign(name="old", settings={"labels": "catalog"})  # made before tiles were recorded
-        assert [recipe.setting(c, "tile") for c in (now, mine, old)] == [64, 128, recipe.DEFAULTS["tile"]]
-        assert [recipe.setting(c, "overlap") for c in (now, mine, old)] == [16, 16, recipe.DEFAULTS["overlap"]]
+        assert [recipe.setting(c, "tile") for c in (now, mine, old)] == [256, 128, recipe.DEFAULTS["tile"]]
+        assert [recipe.setting(c, "overlap") for c in (now, mine, old)] == [32, 32, recipe.DEFAULTS["overlap"]]
 
 
 @pytest.mark.parametrize("budgets, message", [

@@ -505,14 +505,14 @@ def test_the_tiles_a_campaign_recorded_at_creation_are_compared_only_when_asked(
     try:
         config = ExperimentConfig(library=tmp_path, strategies=["sigma_brdf", "random"], budgets=[50, 100],
                                   preset="tiny", steps=10, seed=3, name="t", settings={"samples": 4})
-        _campaigns(cat, config, 10, log=lambda _: None)  # creates both, recording tile 64
+        _campaigns(cat, config, 10, log=lambda _: None)  # creates both, recording the tiles
         with cat.transaction(actor="test") as tx:  # as a campaign made before tiles were recorded
             camp = _campaign(tx.session, "t-random")
             camp.settings = {k: v for k, v in camp.settings.items() if k not in ("tile", "overlap")}
         assert len(_campaigns(cat, config, 10, log=lambda _: None)) == 2
         with cat.session() as s:
-            assert _campaign(s, "t-sigma_brdf").settings["tile"] == 64
-            assert "tile" not in _campaign(s, "t-random").settings  # left as it was: DEFAULTS' 256
+            assert _campaign(s, "t-sigma_brdf").settings["tile"] == 256
+            assert "tile" not in _campaign(s, "t-random").settings  # left as it was: it reads DEFAULTS
         asked = ExperimentConfig(**{**config.__dict__, "settings": {"samples": 4, "tile": 128}})
         with pytest.raises(ExperimentMismatch, match=r"tile"):
             _campaigns(cat, asked, 10, log=lambda _: None)
