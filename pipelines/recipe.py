@@ -34,9 +34,9 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
 #: predict in (evaluation, scoring, previews).  Kept with the campaign, a later change here cannot
 #: change how a running campaign's rounds are evaluated and scored, nor put its σ_BRDF out of the
 #: calibration its earlier rounds fitted; campaigns made before these were recorded have none and
-#: read DEFAULTS' (the same values).  64² tiles (the training crop) make the maps better (−0.5°
-#: angular error on every model measured) but σ_BRDF track the error worse (Pearson −0.15 on
-#: average over the lab mix's 20% models): docs/learning.md, bench/tile_size.py --sigma.
+#: read DEFAULTS' (the same values).  64² tiles (the training crop) make the maps better (−0.50°
+#: angular error, better on all 9 of the lab mix's 20% models) but σ_BRDF track the error worse
+#: (Pearson 0.285 → 0.209, lower on 6 of 9): docs/learning.md, bench/tile_size.py --sigma.
 AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
