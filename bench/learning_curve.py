@@ -35,7 +35,7 @@ from catalog.models import Campaign
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
 from pipelines.formatting import fmt
-from pipelines.recipe import AT_CREATION, parse_settings, round_training, setting
+from pipelines.recipe import AT_CREATION, maps_tiles, parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
 from umat_al.strategies import Candidate, stratified_random
@@ -70,7 +70,7 @@ def measure(camp: Campaign, model, test, measured, val, seed: int) -> tuple[dict
     the trivial predictor of the measured set, and σ_BRDF's calibration fitted on the validation
     carve-out (pipelines.evaluation.calibrate), checked on the same test rows."""
     how = dict(samples=setting(camp, "samples"), tile=setting(camp, "tile"), overlap=setting(camp, "overlap"),
-               seed=seed, pixels=setting(camp, "score_pixels"))
+               seed=seed, pixels=setting(camp, "score_pixels"), maps_tiles=maps_tiles(camp))
     evaluated = test_metrics(model, [(p.code, p.family, p.scan, p.maps) for p in test], [],
                              trivial=pool_means([p.maps for p in measured]), **how)
     cal = calibrate(model, [(p.code, p.family, p.scan, p.maps) for p in val], evaluated["per_material"], **how)

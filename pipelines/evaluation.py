@@ -79,12 +79,14 @@ def pool_means(maps_paths) -> tuple[float, float]:
 
 
 def material_rows(model, pairs, *, samples: int, tile: int, overlap: int, seed: int, pixels: int = 0,
+                  maps_tiles: tuple[int, int] | None = None,
                   trivial: tuple[float, float] | None = None, embed: bool = False) -> list[dict[str, Any]]:
     """umat_al.evaluation.material_row of each of `pairs` ((code, family, scan, maps)), σ on the
     campaign's pixel grid (`pixels`), the overlap capped at a quarter of the tile; with `embed`,
     each row's "embedding" too (a centre crop of `tile`)."""
     return [material_row(model, code, family, scan, maps, samples=samples, tile=tile, overlap=min(overlap, tile // 4),
-                         seed=seed, pixels=pixels, trivial=trivial, embed_side=tile if embed else None)
+                         seed=seed, pixels=pixels, trivial=trivial, embed_side=tile if embed else None,
+                         maps_tiles=maps_tiles)
             for code, family, scan, maps in pairs]
 
 
@@ -94,7 +96,8 @@ PER_MATERIAL_KEYS = ("code", "family", "l_brdf", "angular_deg", "rough_l1", "spe
 
 
 def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int, seed: int,
-                 pixels: int = 0, trivial: tuple[float, float] | None = None) -> dict[str, Any]:
+                 pixels: int = 0, trivial: tuple[float, float] | None = None,
+                 maps_tiles: tuple[int, int] | None = None) -> dict[str, Any]:
     """A round's evaluation: `umat_al.evaluation.summarise` of the test split's rows (Table-2
     metrics, L_BRDF, artifact rate, how well σ_BRDF tracks L_BRDF) and the pool's embedding map
     (`everyone`: (code, family, split, scan) of the pool and the test split; the test scans are
@@ -106,7 +109,7 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
     "sparsification": the curves, "embedding": the pool's map}.
     """
     rows = material_rows(model, test, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
-                         trivial=trivial, embed=bool(everyone))
+                         trivial=trivial, embed=bool(everyone), maps_tiles=maps_tiles)
     summary, curves = summarise(rows)
     known = {r["code"]: r["embedding"] for r in rows if "embedding" in r}
     return {"test": summary, "per_material": [{k: r.get(k) for k in PER_MATERIAL_KEYS} for r in rows],
@@ -114,13 +117,14 @@ def test_metrics(model, test, everyone, *, samples: int, tile: int, overlap: int
 
 
 def calibrate(model, val, per_material: list[dict[str, Any]], *, samples: int, tile: int, overlap: int,
-              seed: int, pixels: int = 0) -> dict[str, Any]:
+              seed: int, pixels: int = 0, maps_tiles: tuple[int, int] | None = None) -> dict[str, Any]:
     """σ_BRDF read as an expected L_BRDF (umat_al.calibration): fitted on the validation
     carve-out `val` ((code, family, scan, maps), measured pool materials the model did not fit),
     checked on the test split's `per_material` rows.  Returns {"fit": the Calibration as a dict
     or None, "why_not": why there is none, "validation": [{code, sigma_brdf, l_brdf}], "test":
     calibration.reliability on the test split (None without a fit)}."""
-    rows = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels)
+    rows = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
+                         maps_tiles=maps_tiles)
     points = [{"code": r["code"], "sigma_brdf": r["sigma_brdf"], "l_brdf": r["l_brdf"]} for r in rows]
     try:
         cal = calibration.fit([p["sigma_brdf"] for p in points], [p["l_brdf"] for p in points])

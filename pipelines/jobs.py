@@ -42,7 +42,7 @@ from pipelines.formatting import json_safe
 from pipelines.lease import Lease
 from pipelines.map_columns import score_columns, score_sigmas
 from pipelines.previews import render_previews
-from pipelines.recipe import round_training, setting
+from pipelines.recipe import maps_tiles, round_training, setting
 from pipelines.round_metrics import headline, store_value, train_curve, trivial_warning, untested_warning
 from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, preview_path, round_dir,
                                  thumb_path, thumbnail)
@@ -263,7 +263,8 @@ def evaluate(step: Step) -> str:
                for m, fam, sc, me in _rows(s, val_ids) if me is not None]
     how = dict(samples=step.setting(camp, "samples"), tile=step.setting(camp, "tile"),
                overlap=step.setting(camp, "overlap"), seed=camp.seed,
-               pixels=step.setting(camp, "score_pixels"))  # σ_BRDF scalar for ρ(σ, L_BRDF)
+               pixels=step.setting(camp, "score_pixels"),  # σ_BRDF scalar for ρ(σ, L_BRDF)
+               maps_tiles=maps_tiles(camp))
     metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
     metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
     write_json_atomic(Path(ck.path) / CALIBRATION, json_safe(metrics["calibration"]))

@@ -21,23 +21,26 @@ from umat_al.errors import UmatError
 #: (at least `val_min`, spread over families; 0: none) are carved out to pick the best model and to
 #: calibrate σ_BRDF (`val_min` 4: umat_al.calibration.MIN_MATERIALS, so that a 10% round calibrates too).
 #: `strategy_params`: the campaign strategy's parameters (umat_al.strategies.get_strategy; e.g.
-#: {"penalty": 0.5} for sigma_brdf_diverse).
+#: {"penalty": 0.5} for sigma_brdf_diverse).  `tile`/`overlap`: the tiles σ is predicted in;
+#: `maps_tile`/`maps_overlap`: the maps' (0: σ's); see AT_CREATION.
 #: When to stop measuring (pipelines.stopping, where 2% is justified): the test L_BRDF improved by
 #: less than `min_improvement` over the last two rounds, or every unmeasured scan's expected
 #: L_BRDF is below `target_lbrdf` (0: either rule off); `stopping` false: never judged.
-DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "score_batch": 8, "thumb_side": 128,
-                            "map_side": 128, "epochs": 300, "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
+DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "maps_tile": 0,
+                            "maps_overlap": 0, "score_batch": 8, "thumb_side": 128, "map_side": 128, "epochs": 300,
+                            "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
                             "strategy_params": {},
                             "train": {}}
 #: What a campaign records in its settings when it is created, unless given: the tiles its rounds
-#: predict in (evaluation, scoring, previews).  Kept with the campaign, a later change here cannot
-#: change how a running campaign's rounds are evaluated and scored, nor put its σ_BRDF out of the
-#: calibration its earlier rounds fitted; campaigns made before these were recorded have none and
-#: read DEFAULTS' (the same values).  64² tiles (the training crop) make the maps better (−0.50°
-#: angular error, better on all 9 of the lab mix's 20% models) but σ_BRDF track the error worse
-#: (Pearson 0.285 → 0.209, lower on 6 of 9): docs/learning.md, bench/tile_size.py --sigma.
-AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32}
+#: predict in.  Kept with the campaign, a later change here cannot change how a running campaign's
+#: rounds are evaluated and scored, nor put its σ_BRDF out of the calibration its rounds fitted;
+#: campaigns made before these were recorded have none and read DEFAULTS' (maps in σ's tiles).
+#: σ_BRDF (scoring, evaluation, calibration) in one 256² tile; the maps (evaluation's accuracy,
+#: export) in 64² tiles, the training crop: on the lab mix's nine 20% models 64² tiles made the maps
+#: better (−0.50°, −0.0052 L_BRDF) but σ_BRDF track the error worse (Pearson 0.285 → 0.209, lower
+#: on 6 of 9): docs/learning.md, bench/tile_size.py --sigma.
+AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32, "maps_tile": 64, "maps_overlap": 16}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
 #: (`umat_al.losses.render_loss`, what the maps are judged by, on 10 of its 50 light-view pairs
@@ -82,6 +85,13 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
 def setting(camp: Campaign, key: str) -> Any:
     """A campaign's setting `key`, or its default."""
     return (camp.settings or {}).get(key, DEFAULTS[key])
+
+
+def maps_tiles(camp: Campaign) -> tuple[int, int]:
+    """(tile, overlap) a campaign's rounds predict the maps in (evaluation, export): `maps_tile`,
+    `maps_overlap`, where 0 (campaigns made before they were recorded) means σ's `tile`, `overlap`."""
+    tile = setting(camp, "maps_tile") or setting(camp, "tile")
+    return tile, setting(camp, "maps_overlap") or setting(camp, "overlap")
 
 
 def round_steps(camp: Campaign, n_fit: int, batch: int) -> int:

@@ -8,7 +8,7 @@ import torch
 from pipelines import evaluation
 from umat_al import io
 from umat_al.data import read_library
-from umat_al.evaluation import embed_scan, evaluate_pairs, summarise
+from umat_al.evaluation import embed_scan, evaluate_pairs, material_row, summarise
 from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS, TRIVIAL_KEYS
 from umat_al.model import build_generator
 
@@ -36,6 +36,25 @@ def test_evaluate_and_a_round_give_the_same_summary(model, pairs):
     assert cli["test"]["l_brdf"] == pytest.approx(np.mean([r["l_brdf"] for r in cli["per_material"]]))
     assert cli["test"]["skill_l_brdf"] == pytest.approx(1 - cli["test"]["l_brdf"] / cli["test"]["trivial_l_brdf"])
     assert cli["trivial_levels"] == {"roughness": 0.4, "specular": 0.3}
+
+
+def test_the_maps_can_be_measured_in_other_tiles_than_sigma(model, pairs):
+    """A round measures σ in one tile and the maps in the training crop's (maps_tiles): the row's
+    accuracy is the deterministic prediction's in those tiles, its σ_BRDF the σ tile's."""
+    from umat_al.infer import predict_tiled
+    from umat_al.mapio import read_maps
+    from umat_al.metrics import table2
+
+    p = pairs[0]
+    plain = material_row(model, p.code, p.family, p.scan, p.maps, samples=3, tile=64, overlap=16, seed=2)
+    split = material_row(model, p.code, p.family, p.scan, p.maps, samples=3, tile=64, overlap=16, seed=2,
+                         maps_tiles=(32, 8))
+    assert split["sigma_brdf"] == plain["sigma_brdf"]
+    maps = predict_tiled(model, io.read_scan(p.scan).rgb, tile=32, overlap=8).maps
+    gt = torch.from_numpy(np.ascontiguousarray(read_maps(p.maps).normalised().to_array()))
+    expected = table2(gt, torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32)))
+    assert split["angular_deg"] == pytest.approx(expected["angular_deg"]) != plain["angular_deg"]
+    assert split["l_brdf"] == pytest.approx(expected["l_brdf"])
 
 
 def test_without_a_trivial_predictor_its_keys_are_none():

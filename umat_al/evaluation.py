@@ -68,17 +68,23 @@ def trivial_levels(pairs: list, run_dir) -> tuple[float, float] | None:
 
 def material_row(model: torch.nn.Module, code: str, family: str, scan_path, maps_path, *, samples: int,
                  tile: int, overlap: int, seed: int = 0, pixels: int | None = None,
-                 trivial: tuple[float, float] | None = None, embed_side: int | None = None) -> dict[str, Any]:
+                 trivial: tuple[float, float] | None = None, embed_side: int | None = None,
+                 maps_tiles: tuple[int, int] | None = None) -> dict[str, Any]:
     """One material measured: code, family, TABLE2_KEYS, trivial_{TABLE2_KEYS} (None without
     `trivial` = (roughness, specular)), artifact, sigma_brdf and sigma_{map} (None without σ).
-    With `embed_side`, also "embedding": `embed_scan` of the scan already read."""
+    With `embed_side`, also "embedding": `embed_scan` of the scan already read.  σ is predicted in
+    `tile`/`overlap` tiles; the maps measured too, unless `maps_tiles` = (tile, overlap) differs:
+    then they come from a deterministic prediction in those tiles."""
     scan = io.read_scan(scan_path)
     stack = mapio.read_maps(maps_path)
     mapio.check_same_size(scan, stack, source=f"{code} ({Path(scan_path).name}, {Path(maps_path).name})")
     gt = torch.from_numpy(np.ascontiguousarray(stack.validate(str(maps_path)).normalised().to_array()))
     pred = predict_tiled(model, scan.rgb, tile=tile, overlap=overlap, samples=samples, seed=seed,
                          pixels=pixels or None)
-    est = torch.from_numpy(np.ascontiguousarray(pred.maps, dtype=np.float32))  # the deterministic prediction
+    maps = pred.maps  # the deterministic prediction
+    if maps_tiles is not None and tuple(maps_tiles) != (tile, overlap):
+        maps = predict_tiled(model, scan.rgb, tile=maps_tiles[0], overlap=maps_tiles[1]).maps
+    est = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
     flat = table2(gt, trivial_maps(gt, *trivial)) if trivial is not None else dict.fromkeys(TABLE2_KEYS)
     row = {"code": code, "family": family, **table2(gt, est), **{f"trivial_{k}": v for k, v in flat.items()},
            "artifact": bool(artifacts(torch.from_numpy(np.ascontiguousarray(scan.rgb, dtype=np.float32)), est,

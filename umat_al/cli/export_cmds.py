@@ -113,7 +113,7 @@ def _campaign_model(cat, s, campaign) -> Model | None:
     from sqlalchemy import select
 
     from catalog.models import Checkpoint, Round
-    from pipelines.recipe import setting
+    from pipelines.recipe import maps_tiles
     from umat_al.checkpoint import load_generator
     from umat_al.errors import BadCheckpoint
 
@@ -126,7 +126,7 @@ def _campaign_model(cat, s, campaign) -> Model | None:
     if ck.sha256 and generator.checkpoint["generator_sha256"] != ck.sha256:
         raise BadCheckpoint(f"{ck.path}: generator weights differ from the ones round {rnd.index} of campaign "
                             f"{campaign.name} was trained to (sha256 {ck.sha256[:12]}…); `umat-al fsck` checks them")
-    return Model(generator, setting(campaign, "tile"), setting(campaign, "overlap"),
+    return Model(generator, *maps_tiles(campaign),
                  {"kind": "predicted", "campaign": campaign.name, "round": rnd.index, **generator.checkpoint})
 
 

@@ -75,7 +75,8 @@ def campaign_create(
         "--min-improvement", help="Stop once the test L_BRDF improves by less than this share over two rounds "
                                   f"(0: never by that rule; default {DEFAULTS['min_improvement']:g}).")] = None,
     options: Annotated[Optional[list[str]], typer.Option(
-        "--set", help="Other setting KEY=VALUE: samples, tile, overlap, score_batch, thumb_side, map_side, "
+        "--set", help="Other setting KEY=VALUE: samples, tile, overlap (σ's tiles), maps_tile, maps_overlap "
+                      "(the maps'), score_batch, thumb_side, map_side, "
                       "stopping=false (never stop before the last budget), "
                       "or train.KEY for the trainer (train.batch=4).")] = None,
     db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False,
