@@ -82,11 +82,11 @@ def material_rows(model, pairs, *, samples: int, tile: int, overlap: int, seed: 
                   maps_tiles: tuple[int, int] | None = None,
                   trivial: tuple[float, float] | None = None, embed: bool = False) -> list[dict[str, Any]]:
     """umat_al.evaluation.material_row of each of `pairs` ((code, family, scan, maps)), σ on the
-    campaign's pixel grid (`pixels`), the overlap capped at a quarter of the tile; with `embed`,
-    each row's "embedding" too (a centre crop of `tile`)."""
+    campaign's pixel grid (`pixels`), the overlaps (σ's and `maps_tiles`') capped at a quarter of
+    their tile; with `embed`, each row's "embedding" too (a centre crop of `tile`)."""
     return [material_row(model, code, family, scan, maps, samples=samples, tile=tile, overlap=min(overlap, tile // 4),
                          seed=seed, pixels=pixels, trivial=trivial, embed_side=tile if embed else None,
-                         maps_tiles=maps_tiles)
+                         maps_tiles=maps_tiles and (maps_tiles[0], min(maps_tiles[1], maps_tiles[0] // 4)))
             for code, family, scan, maps in pairs]
 
 

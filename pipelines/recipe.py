@@ -36,11 +36,12 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
 #: predict in.  Kept with the campaign, a later change here cannot change how a running campaign's
 #: rounds are evaluated and scored, nor put its σ_BRDF out of the calibration its rounds fitted;
 #: campaigns made before these were recorded have none and read DEFAULTS' (maps in σ's tiles).
-#: σ_BRDF (scoring, evaluation, calibration) in one 256² tile; the maps (evaluation's accuracy,
-#: export) in 64² tiles, the training crop: on the lab mix's nine 20% models 64² tiles made the maps
-#: better (−0.50°, −0.0052 L_BRDF) but σ_BRDF track the error worse (Pearson 0.285 → 0.209, lower
-#: on 6 of 9): docs/learning.md, bench/tile_size.py --sigma.
-AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32, "maps_tile": 64, "maps_overlap": 16}
+#: σ_BRDF (scoring, evaluation, calibration) and the maps in one 256² tile (maps_tile 0: σ's).
+#: 64² tiles, the training crop, make the maps more accurate (−0.50°, −0.0052 L_BRDF on the lab
+#: mix's nine 20% models) but σ_BRDF track the error worse (Pearson 0.285 → 0.209, lower on 6 of 9;
+#: bench/tile_size.py --sigma), and maps predicted in them (maps_tile=64) carry the tiles' blocks
+#: in roughness and specular: the demo's artifact rate went 0.46 → 0.93 (docs/learning.md).
+AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32, "maps_tile": 0, "maps_overlap": 0}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
 #: a model that learns within a round on a CPU.  The per-map L1 terms and the rendered L_BRDF
 #: (`umat_al.losses.render_loss`, what the maps are judged by, on 10 of its 50 light-view pairs

@@ -53,7 +53,7 @@ def test_create_with_every_option(catalog):
     assert (c.strategy, c.budgets, c.preset, c.steps, c.seed, c.warm_start) == \
            ("random", [25, 50, 100], "tiny", 20, 7, True)
     assert c.settings == {"labels": "campaign", "samples": 4, "train": {"batch": 2}, "tile": 256, "overlap": 32,
-                          "maps_tile": 64, "maps_overlap": 16}
+                          "maps_tile": 0, "maps_overlap": 0}
 
 
 def test_a_campaign_keeps_the_tiles_of_its_creation(catalog, monkeypatch):
