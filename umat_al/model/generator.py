@@ -32,6 +32,7 @@ from torch import nn
 
 from umat_al.maps import MAPS
 from umat_al.model.blocks import LinearAttention, MobileViTBlock, ResBlock, pad_to_multiple
+from umat_al.uncertainty import gather_pixels
 
 
 
@@ -125,11 +126,6 @@ class HeadEnsemble(nn.Module):
         return outs[pick, torch.arange(h.shape[0], device=h.device)]
 
 
-def _gather(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """(B,C,H,W) -> (B,C,*index.shape): the pixels at the flat indices `index` (into H×W)."""
-    return t.flatten(-2)[..., index.reshape(-1)].reshape(*t.shape[:-2], *index.shape)
-
-
 def normals_from_height(height: torch.Tensor) -> torch.Tensor:
     """(B,1,H,W) height in px -> unit normals (B,3,H,W) of that surface, by central differences
     (one-sided at the border, as numpy.gradient): (-dh/dcol, dh/drow, 1) / |·|, +Y up the image."""
@@ -219,13 +215,13 @@ class Generator(nn.Module):
         outs = []
         for m, head, f in zip(MAPS, self.mlps, feats):
             if not (m.vector and self.height_normals):
-                outs.append(self._finish(m.vector, head(_gather(f, index), sample=sample)))
+                outs.append(self._finish(m.vector, head(gather_pixels(f, index), sample=sample)))
                 continue
             rows, cols = index // width, index % width
             up, down = (rows + 1).clamp(max=height - 1), (rows - 1).clamp(min=0)
             right, left = (cols + 1).clamp(max=width - 1), (cols - 1).clamp(min=0)
             stencil = torch.cat([up * width + cols, down * width + cols, rows * width + right, rows * width + left])
-            h = head(_gather(f, stencil), sample=sample).unflatten(-2, (4, index.shape[0]))[:, 0]  # (B,4,gh,gw)
+            h = head(gather_pixels(f, stencil), sample=sample).unflatten(-2, (4, index.shape[0]))[:, 0]  # (B,4,gh,gw)
             d_row = (h[:, 0] - h[:, 1]) / (up - down).clamp_min(1)
             d_col = (h[:, 2] - h[:, 3]) / (right - left).clamp_min(1)
             n = torch.stack([-d_col, d_row, torch.ones_like(d_row)], dim=1)
