@@ -333,16 +333,16 @@ def extend(cat: Catalog, campaign: str, budgets: list[float], *, holder: str | N
         with cat.transaction(actor=actor) as tx:
             lease.fence(tx.session)
             camp = tx.session.get(Campaign, lease.campaign_id)
-            old = [float(b) for b in camp.budgets]
-            try:
-                new = check_budgets(old + [float(b) for b in budgets])
-            except UmatError as e:
-                raise type(e)(f"campaign {name} (budgets {','.join(f'{b:g}' for b in old)}): {e}") from None
             rnd = current_round(tx.session, camp)
             stop = stop_of(rnd)
             if stop is not None:
                 raise UmatError(f"campaign {name} was stopped by its stopping rule at round {stop['round']} "
                                 f"({stop.get('why')}); make a new campaign to measure more")
+            old = [float(b) for b in camp.budgets]
+            try:
+                new = check_budgets(old + [float(b) for b in budgets])
+            except UmatError as e:
+                raise type(e)(f"campaign {name} (budgets {','.join(f'{b:g}' for b in old)}): {e}") from None
             reopen = rnd is not None and rnd.state == "done" and is_final(camp, rnd)
             camp.budgets = new
             tx.event("campaign.extend", name, budgets=new, previous=old)

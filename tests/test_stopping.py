@@ -201,6 +201,22 @@ def test_a_stopped_campaigns_round_run_says_why_and_changes_nothing(stopped, tmp
         assert s.scalar(select(Campaign.lease_holder)) is None
 
 
+def test_a_stopped_campaign_cannot_be_extended_and_nothing_changes(stopped, tmp_path, backend):
+    """`campaign extend` refuses a campaign its rule stopped (its σ says nothing more pays), with
+    the round and the reason, leaving the schedule, the round and the report as they were."""
+    cat = clone(stopped, tmp_path, backend)
+    before, report = counts(cat), (round_folder(cat, 1) / "report.json").read_bytes()
+    r = cli(cat, "campaign", "extend", "lab", "--budgets", "50")
+    assert r.exit_code == 2, r.output
+    assert "campaign lab was stopped by its stopping rule at round 1" in r.output and "make a new campaign" in r.output
+    assert counts(cat) == before and (round_folder(cat, 1) / "report.json").read_bytes() == report
+    with cat.session() as s:
+        camp = s.scalar(select(Campaign))
+        assert [float(b) for b in camp.budgets] == [25.0, 50.0, 100.0] and camp.lease_holder is None
+        assert s.scalar(select(func.count()).select_from(Event).where(Event.kind == "campaign.extend")) == 0
+    assert round_states(cat)[-1] == (1, "sigma_brdf", "done", 25.0)
+
+
 def test_campaign_list_round_status_and_the_report_show_the_stop(stopped, tmp_path, backend):
     cat = clone(stopped, tmp_path, backend)
     table = cli(cat, "campaign", "list").output
