@@ -122,14 +122,17 @@ def calibrate(model, val, per_material: list[dict[str, Any]], *, samples: int, t
     carve-out `val` ((code, family, scan, maps), measured pool materials the model did not fit),
     checked on the test split's `per_material` rows.  Returns {"fit": the Calibration as a dict
     or None, "why_not": why there is none, "validation": [{code, sigma_brdf, l_brdf}], "test":
-    calibration.reliability on the test split (None without a fit)}."""
+    calibration.reliability on the test split (None without a fit), "sigma_from": how σ_BRDF was
+    measured ({samples, tile, overlap}: what `umat-al predict` must use to read it the same way)}."""
+    measured = {"sigma_from": {"samples": samples, "tile": tile, "overlap": min(overlap, tile // 4)}}
     rows = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
                          maps_tiles=maps_tiles)
     points = [{"code": r["code"], "sigma_brdf": r["sigma_brdf"], "l_brdf": r["l_brdf"]} for r in rows]
     try:
         cal = calibration.fit([p["sigma_brdf"] for p in points], [p["l_brdf"] for p in points])
     except calibration.CannotCalibrate as e:
-        return {"fit": None, "why_not": str(e), "validation": points, "test": None}
+        return {"fit": None, "why_not": str(e), "validation": points, "test": None, **measured}
     tested = [r for r in per_material if r.get("sigma_brdf") is not None and r.get("l_brdf") is not None]
     return {"fit": cal.as_dict(), "why_not": None, "validation": points,
-            "test": calibration.reliability(cal, [r["sigma_brdf"] for r in tested], [r["l_brdf"] for r in tested])}
+            "test": calibration.reliability(cal, [r["sigma_brdf"] for r in tested], [r["l_brdf"] for r in tested]),
+            **measured}

@@ -106,6 +106,34 @@ def test_predict_reads_sigma_through_the_calibration_beside_the_model(run, libra
     assert "expected L_BRDF" in r.output and "80% interval" in r.output
 
 
+def test_predict_and_evaluate_measure_sigma_as_the_round_did(run, library, tmp_path):
+    """calibration.json says how the round measured the σ_BRDF it calibrated (samples, tiles):
+    predict and evaluate use that unless told otherwise, and predict gives no expected L_BRDF
+    for a σ_BRDF measured another way."""
+    import shutil
+
+    from umat_al.calibration import fit
+
+    scan = sorted((library / "scans").glob("*.tif"))[0]
+    model = tmp_path / "model"
+    shutil.copytree(run, model)
+    how = {"samples": 3, "tile": 48, "overlap": 8}
+    cal = fit([-4.0, -3.5, -3.0, -2.5, -2.0], [0.20, 0.22, 0.26, 0.27, 0.33])
+    (model / "calibration.json").write_text(json.dumps({"fit": cal.as_dict(), "why_not": None, "sigma_from": how}))
+    (same,) = json.loads(cli("predict", scan, "--model", model, "--out", tmp_path / "a", "--json").output)
+    assert {k: same[k] for k in how} == how and same["expected_l_brdf"] is not None
+    other = cli("predict", scan, "--model", model, "--out", tmp_path / "b", "--samples", "4")
+    assert other.exit_code == 0, other.output
+    assert "no expected L_BRDF: the round's calibration reads σ_BRDF measured with samples" in other.output
+    result = json.loads((tmp_path / "b" / scan.stem / "result.json").read_text())
+    assert result["samples"] == 4 and result["tile"] == 48 and "expected_l_brdf" not in result
+    report = json.loads(cli("evaluate", library, "--model", model, "--json").output)
+    assert (report["samples"], report["tile"], report["overlap"]) == (3, 48, 8)
+    (model / "calibration.json").write_text("[1, 2]")
+    bad = cli("predict", scan, "--model", model, "--out", tmp_path / "c")
+    assert bad.exit_code != 0 and "calibration.json: not a calibration file" in bad.output
+
+
 def test_predict_a_bad_scan_names_it(run, tmp_path):
     bad = tmp_path / "broken.tif"
     bad.write_bytes(b"not a tiff at all")

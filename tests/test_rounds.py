@@ -25,6 +25,7 @@ from catalog.models import (Campaign, Checkpoint, Event, Family, Material, Measu
                             Selection)
 from pipelines.campaigns import create_campaign
 from pipelines.importing import import_measurements, import_scans
+from pipelines.recipe import setting
 from umat_al.cli import app
 from umat_al.errors import UmatError
 
@@ -358,6 +359,10 @@ def test_a_round_calibrates_sigma_on_its_validation_materials(tmp_path, library,
     assert not set(codes) & split_test_codes(cat)
     assert cal["fit"] is not None and cal["fit"]["n"] == 4 and cal["fit"]["b"] >= 0
     assert json.loads((Path(ck.path) / "calibration.json").read_text()) == cal
+    with cat.session() as s:
+        camp = s.scalar(select(Campaign))
+        assert cal["sigma_from"] == {"samples": setting(camp, "samples"), "tile": setting(camp, "tile"),
+                                     "overlap": min(setting(camp, "overlap"), setting(camp, "tile") // 4)}
     fit = Calibration.from_dict(cal["fit"])
     per = metrics["per_material"]
     low, high = fit.interval([p["sigma_brdf"] for p in per])

@@ -146,13 +146,38 @@ def describe(cal: Calibration, sigma: float) -> str:
             f"{float(low):.3g}–{float(high):.3g})")
 
 
+def _load(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        raise UmatError(f"{path}: not a calibration file ({e})") from None
+    if not isinstance(data, dict):
+        raise UmatError(f"{path}: not a calibration file (a JSON object was expected)")
+    return data
+
+
 def read(path: Path) -> Calibration | None:
     """The calibration a round wrote beside its model (umat_al.checkpoint.CALIBRATION; what
     `pipelines.evaluation.calibrate` returns), or None where there is none or it had no fit."""
-    try:
-        fitted = json.loads(Path(path).read_text()).get("fit")
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError, AttributeError) as e:
-        raise UmatError(f"{path}: not a calibration file ({e})") from None
+    fitted = (_load(path) or {}).get("fit")
     return Calibration.from_dict(fitted) if fitted else None
+
+
+#: How `umat-al predict` and `evaluate` measure σ_BRDF where no round says how.
+SIGMA_DEFAULTS: dict[str, int] = {"samples": 20, "tile": 512, "overlap": 64}
+
+
+def sigma_measure(path: Path, **given: int | None) -> tuple[dict[str, int], list[str]]:
+    """How to measure σ_BRDF with the model whose calibration file is `path`: each setting of
+    SIGMA_DEFAULTS as `given` (None: not given), else as the round measured the σ_BRDF its
+    calibration reads ("sigma_from", written by `pipelines.evaluation.calibrate`), else the
+    default.  Returns (the settings, the names of those given that differ from the round's): a
+    σ_BRDF measured otherwise (fewer MC samples shift it; other tiles change the maps) is not
+    what the calibration maps to an expected error."""
+    recorded = (_load(path) or {}).get("sigma_from") or {}
+    how = {k: given.get(k) if given.get(k) is not None else int(recorded.get(k, default))
+           for k, default in SIGMA_DEFAULTS.items()}
+    differ = [k for k in SIGMA_DEFAULTS if k in recorded and how[k] != recorded[k]]
+    return how, differ

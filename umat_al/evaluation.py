@@ -129,7 +129,7 @@ def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, ti
                    progress: Callable[[int, int, dict], None] | None = None) -> dict:
     """`umat-al evaluate`: `material_row` of every pair (umat_al.data.Pair) and their `summarise`.
 
-    Returns {"n", "samples", "test": the summary, "trivial_levels": {"roughness", "specular"}
+    Returns {"n", "samples", "tile", "overlap", "test": the summary, "trivial_levels": {"roughness", "specular"}
     (the trivial predictor's constants, `trivial_levels`; None without them, and then the
     trivial_* and skill_* are None), "sparsification": the curves, "per_material": the rows}.
     `progress(done, total, row)` is called after each material."""
@@ -142,6 +142,6 @@ def evaluate_pairs(model: torch.nn.Module, pairs: list, *, samples: int = 20, ti
         if progress is not None:
             progress(i + 1, len(pairs), rows[-1])
     summary, curves = summarise(rows)
-    return {"n": len(rows), "samples": samples, "test": summary,
+    return {"n": len(rows), "samples": samples, "tile": tile, "overlap": overlap, "test": summary,
             "trivial_levels": dict(zip(("roughness", "specular"), trivial or (None, None))),
             "sparsification": curves, "per_material": rows}

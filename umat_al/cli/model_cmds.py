@@ -67,12 +67,16 @@ def train(data_dir: Annotated[Path, typer.Argument(help="Library folder with man
 def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, PNG, JPEG, EXR).")],
             model: ModelOption,
             out: Annotated[Path, typer.Option("--out", help="Folder for the results, one sub-folder per scan.")],
-            samples: Annotated[int, typer.Option(min=0, help="MC-Dropout samples for σ (0: maps only).")] = 20,
-            tile: Annotated[int, typer.Option(min=16, help="Tile side, px (memory grows with it).")] = 512,
-            overlap: Annotated[int, typer.Option(min=0, help="Tile overlap, px.")] = 64,
+            samples: Annotated[Optional[int], typer.Option(
+                min=0, help="MC-Dropout samples for σ (0: maps only) [default: the round's, else 20].")] = None,
+            tile: Annotated[Optional[int], typer.Option(
+                min=16, help="Tile side, px (memory grows with it) [default: the round's, else 512].")] = None,
+            overlap: Annotated[Optional[int], typer.Option(
+                min=0, help="Tile overlap, px [default: the round's, else 64].")] = None,
             json_out: JsonOption = False) -> None:
     """Predict maps, σ maps, σ_BRDF and three re-renders for each scan; with a round's model (its
-    run folder holds the calibration of σ_BRDF), the expected L_BRDF and its 80% interval too.
+    run folder holds the calibration of σ_BRDF), the expected L_BRDF and its 80% interval too,
+    σ measured as the round measured it (samples and tiles; the calibration says how).
 
     Example: umat-al predict scans/*.tif --model runs/small --out predictions --samples 20
     """
@@ -92,10 +96,14 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
     folders = {path: safe_child(out, path.stem) for path in scans}  # "...png" would write into out/..
     generator = load_generator(model)
     cal = calibration.read(model / CALIBRATION)
+    how, differ = calibration.sigma_measure(model / CALIBRATION, samples=samples, tile=tile, overlap=overlap)
+    if cal is not None and differ and how["samples"] > 0:
+        err_console.print(f"no expected L_BRDF: the round's calibration reads σ_BRDF measured with "
+                          f"{', '.join(differ)} as the round had them; drop those options to get it", highlight=False)
+        cal = None
     results = []
     for path in scans:
-        result = save_prediction(generator, path, folders[path], samples=samples, tile=tile, overlap=overlap,
-                                 calibration=cal)
+        result = save_prediction(generator, path, folders[path], **how, calibration=cal)
         results.append(result)
         if not json_out:
             sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""
@@ -113,16 +121,20 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
              codes_file: Annotated[Optional[Path], typer.Option(
                  "--codes-file", help="Evaluate these codes (one per line) instead of the run's held-out "
                                       "codes; none may have been trained on.")] = None,
-             samples: Annotated[int, typer.Option(min=2, help="MC-Dropout samples for σ_BRDF.")] = 20,
-             tile: Annotated[int, typer.Option(min=16, help="Tile side, px.")] = 512,
+             samples: Annotated[Optional[int], typer.Option(
+                 min=2, help="MC-Dropout samples for σ_BRDF [default: the round's, else 20].")] = None,
+             tile: Annotated[Optional[int], typer.Option(
+                 min=16, help="Tile side, px [default: the round's, else 512].")] = None,
              json_out: JsonOption = False) -> None:
     """Table-2 metrics and artifact rate on held-out materials, beside the trivial predictor's (flat
     normals, the training materials' mean roughness and specular) with the skill 1 − metric/trivial;
     and how well σ_BRDF tracks L_BRDF: Pearson, Spearman, AUSE against a random ranking's, top-k capture.
+    With a round's model, σ_BRDF and the maps are measured as the round measured them.
 
     Example: umat-al evaluate library --model runs/small --json
     """
-    from umat_al.checkpoint import load_generator
+    from umat_al.calibration import sigma_measure
+    from umat_al.checkpoint import CALIBRATION, load_generator
     from umat_al.data import read_library
     from umat_al.evaluation import evaluate_pairs, held_out_pairs, trivial_levels
 
@@ -136,7 +148,8 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
         err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}{flat}, "
                           f"σ_BRDF {row['sigma_brdf']:.3f}", highlight=False)
 
-    report = evaluate_pairs(generator, pairs, samples=samples, tile=tile, trivial=trivial,
+    how, _ = sigma_measure(model / CALIBRATION, samples=samples, tile=tile)
+    report = evaluate_pairs(generator, pairs, **how, trivial=trivial,
                             progress=None if json_out else show)
     report["model"] = generator.checkpoint
     if json_out:
