@@ -124,14 +124,18 @@ def test_predict_and_evaluate_measure_sigma_as_the_round_did(run, library, tmp_p
     assert {k: same[k] for k in how} == how and same["expected_l_brdf"] is not None
     other = cli("predict", scan, "--model", model, "--out", tmp_path / "b", "--samples", "4")
     assert other.exit_code == 0, other.output
-    assert "no expected L_BRDF: the round's calibration reads σ_BRDF measured with samples" in other.output
+    assert ("no expected L_BRDF: the round calibrated σ_BRDF measured with --samples 3 (not 4)"
+            in " ".join(other.output.split()))
     result = json.loads((tmp_path / "b" / scan.stem / "result.json").read_text())
     assert result["samples"] == 4 and result["tile"] == 48 and "expected_l_brdf" not in result
     report = json.loads(cli("evaluate", library, "--model", model, "--json").output)
     assert (report["samples"], report["tile"], report["overlap"]) == (3, 48, 8)
-    (model / "calibration.json").write_text("[1, 2]")
-    bad = cli("predict", scan, "--model", model, "--out", tmp_path / "c")
-    assert bad.exit_code != 0 and "calibration.json: not a calibration file" in bad.output
+    for broken in ("[1, 2]", json.dumps({"fit": None, "sigma_from": {"samples": "many"}})):
+        (model / "calibration.json").write_text(broken)
+        bad = cli("predict", scan, "--model", model, "--out", tmp_path / "c")
+        said = " ".join(bad.output.split())
+        assert bad.exit_code == 2 and "calibration.json: not a calibration file" in said, bad.output
+        assert not (tmp_path / "c").exists()
 
 
 def test_predict_a_bad_scan_names_it(run, tmp_path):

@@ -169,15 +169,16 @@ def read(path: Path) -> Calibration | None:
 SIGMA_DEFAULTS: dict[str, int] = {"samples": 20, "tile": 512, "overlap": 64}
 
 
-def sigma_measure(path: Path, **given: int | None) -> tuple[dict[str, int], list[str]]:
+def sigma_measure(path: Path, **given: int | None) -> tuple[dict[str, int], dict[str, int]]:
     """How to measure σ_BRDF with the model whose calibration file is `path`: each setting of
     SIGMA_DEFAULTS as `given` (None: not given), else as the round measured the σ_BRDF its
     calibration reads ("sigma_from", written by `pipelines.evaluation.calibrate`), else the
-    default.  Returns (the settings, the names of those given that differ from the round's): a
+    default.  Returns (the settings, {setting: the round's value} for those given otherwise): a
     σ_BRDF measured otherwise (fewer MC samples shift it; other tiles change the maps) is not
     what the calibration maps to an expected error."""
     recorded = (_load(path) or {}).get("sigma_from") or {}
-    how = {k: given.get(k) if given.get(k) is not None else int(recorded.get(k, default))
+    if not isinstance(recorded, dict) or not all(isinstance(recorded.get(k, 1), int) for k in SIGMA_DEFAULTS):
+        raise UmatError(f"{path}: not a calibration file (sigma_from {recorded!r} is not whole numbers)")
+    how = {k: given[k] if given.get(k) is not None else recorded.get(k, default)
            for k, default in SIGMA_DEFAULTS.items()}
-    differ = [k for k in SIGMA_DEFAULTS if k in recorded and how[k] != recorded[k]]
-    return how, differ
+    return how, {k: recorded[k] for k in SIGMA_DEFAULTS if k in recorded and how[k] != recorded[k]}

@@ -98,8 +98,9 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
     cal = calibration.read(model / CALIBRATION)
     how, differ = calibration.sigma_measure(model / CALIBRATION, samples=samples, tile=tile, overlap=overlap)
     if cal is not None and differ and how["samples"] > 0:
-        err_console.print(f"no expected L_BRDF: the round's calibration reads σ_BRDF measured with "
-                          f"{', '.join(differ)} as the round had them; drop those options to get it", highlight=False)
+        err_console.print("no expected L_BRDF: the round calibrated σ_BRDF measured with "
+                          + ", ".join(f"--{k} {v} (not {how[k]})" for k, v in differ.items())
+                          + "; leave those options out to get it", highlight=False)
         cal = None
     results = []
     for path in scans:
