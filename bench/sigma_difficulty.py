@@ -1,6 +1,6 @@
 """Is a material's error its model's uncertainty or its own difficulty?
 
-    .venv/bin/python bench/sigma_difficulty.py --library LIB ROUND [ROUND ...]
+    .venv/bin/python bench/sigma_difficulty.py --library LIB ROUND [ROUND ...] [--drop CODE]
 
 Each ROUND is a round's folder (`…/round-N`, holding report.json and model/) of a campaign on
 library LIB.  Over the round's test rows (its report's per-material L_BRDF, σ_BRDF and trivial
@@ -13,7 +13,10 @@ L_BRDF) prints, per round and as the mean over rounds:
   material is, Pearson(d, L_BRDF) whether d would track the error;
 - σ_BRDF + log d: log L_BRDF regressed on both (2-fold over the test rows, so each row is
   predicted by a fit it was not in), its Pearson against L_BRDF beside σ_BRDF's.
-The trivial maps here use the pool's mean roughness and specular (all non-test materials of LIB).
+With `--drop CODE`, the mean test L_BRDF of each round with and without that material too (one
+scan far off the others decides Pearson and lifts the mean).  The maps are predicted in the tiles
+the round measured σ_BRDF in (its model/calibration.json), else `--tile`/`--overlap`.  The trivial
+maps here use the pool's mean roughness and specular (all non-test materials of LIB).
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ import torch
 from scipy.stats import pearsonr, spearmanr
 
 from umat_al import mapio
-from umat_al.checkpoint import load_generator
+from umat_al.calibration import load
+from umat_al.checkpoint import CALIBRATION, load_generator
 from umat_al.data import read_library
 from umat_al.infer import predict_tiled
 from umat_al.io import read_scan
@@ -53,6 +57,7 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=256)
     ap.add_argument("--overlap", type=int, default=32)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--drop", help="a test code: the mean L_BRDF without it too")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     library = {p.code: p for p in read_library(args.library)}
@@ -61,25 +66,30 @@ def main() -> None:
     levels = stack_means(mapio.read_maps(p.maps).to_array() for code, p in library.items() if code not in test)
     print(f"{len(args.rounds)} rounds, {len(test)} test materials; the pool's mean roughness {levels[0]:.3f}, "
           f"specular {levels[1]:.3f}")
-    print(f"{'round':<40} " + " ".join(f"{c:>12}" for c in COLUMNS))
+    columns = COLUMNS + (("L_BRDF", f"w/o {args.drop}") if args.drop else ())
+    print(f"{'round':<40} " + " ".join(f"{c:>12}" for c in columns))
     table = []
     for folder, rows in reports.items():
         model = load_generator(folder / "model")
+        tiles = load(folder / "model" / CALIBRATION)[1] or {"tile": args.tile, "overlap": args.overlap}
         d = []
         for row in rows:
             scan = read_scan(library[row["code"]].scan)
             est = torch.from_numpy(np.ascontiguousarray(
-                predict_tiled(model, scan.rgb, tile=args.tile, overlap=args.overlap).maps, dtype=np.float32))
+                predict_tiled(model, scan.rgb, tile=tiles["tile"], overlap=tiles["overlap"]).maps, dtype=np.float32))
             d.append(float(table2(est, trivial_maps(est, *levels))["l_brdf"]))
         d = np.array(d)
         l_brdf, sigma, trivial = (np.array([row[k] for row in rows]) for k in ("l_brdf", "sigma_brdf", "trivial_l_brdf"))
         values = [pearsonr(sigma, l_brdf)[0], spearmanr(sigma, l_brdf)[0], pearsonr(trivial, l_brdf)[0],
                   pearsonr(d, trivial)[0], pearsonr(d, l_brdf)[0], pearsonr(two_fold(sigma, d, l_brdf), l_brdf)[0]]
+        if args.drop:
+            values += [l_brdf.mean(), np.mean([row["l_brdf"] for row in rows if row["code"] != args.drop])]
         table.append(values)
-        print(f"{'/'.join(folder.parts[-2:]):<40} " + " ".join(f"{v:>+12.2f}" for v in values), flush=True)
+        print(f"{'/'.join(folder.parts[-2:]):<40} " + " ".join(f"{v:>+12.4f}" if i >= len(COLUMNS) else f"{v:>+12.2f}"
+                                                               for i, v in enumerate(values)), flush=True)
     a = np.array(table)
     for name, row in (("mean", a.mean(0)), ("min", a.min(0)), ("max", a.max(0))):
-        print(f"{name:<40} " + " ".join(f"{v:>+12.2f}" for v in row))
+        print(f"{name:<40} " + " ".join(f"{v:>+12.2f}" for v in row[:len(COLUMNS)]))
 
 
 if __name__ == "__main__":

@@ -124,7 +124,8 @@ def calibrate(model, val, per_material: list[dict[str, Any]], *, samples: int, t
     or None, "why_not": why there is none, "validation": [{code, sigma_brdf, l_brdf}], "test":
     calibration.reliability on the test split (None without a fit), "sigma_from": how σ_BRDF was
     measured ({samples, tile, overlap}: what `umat-al predict` must use to read it the same way)}."""
-    measured = {"sigma_from": {"samples": samples, "tile": tile, "overlap": min(overlap, tile // 4)}}
+    overlap = min(overlap, tile // 4)  # as material_rows caps it: what sigma_from records
+    measured = {"sigma_from": {"samples": samples, "tile": tile, "overlap": overlap}}
     rows = material_rows(model, val, samples=samples, tile=tile, overlap=overlap, seed=seed, pixels=pixels,
                          maps_tiles=maps_tiles)
     points = [{"code": r["code"], "sigma_brdf": r["sigma_brdf"], "l_brdf": r["l_brdf"]} for r in rows]

@@ -323,8 +323,8 @@ def extend(cat: Catalog, campaign: str, budgets: list[float], *, holder: str | N
     A campaign whose final round is done goes on: that round has scored the unmeasured pool
     already, so it goes back to selecting and picks for the first new budget at the next
     `round run` (its report, written without picks, is dropped to be written again with them).
-    Refused, with nothing changed: budgets that do not all lie above the schedule's last, and a
-    campaign its stopping rule stopped.  Returns what was done."""
+    Refused, with nothing changed: a campaign its stopping rule stopped, and budgets that do not
+    all lie above the schedule's last.  Returns what was done."""
     if not budgets:
         raise UmatError("give the budgets to add, e.g. --budgets 40,60")
     with cat.session() as s:

@@ -130,7 +130,17 @@ def test_predict_and_evaluate_measure_sigma_as_the_round_did(run, library, tmp_p
     assert result["samples"] == 4 and result["tile"] == 48 and "expected_l_brdf" not in result
     report = json.loads(cli("evaluate", library, "--model", model, "--json").output)
     assert (report["samples"], report["tile"], report["overlap"]) == (3, 48, 8)
-    for broken in ("[1, 2]", json.dumps({"fit": None, "sigma_from": {"samples": "many"}})):
+    (model / "calibration.json").write_text(json.dumps({"fit": None, "sigma_from": {**how, "samples": 1}}))
+    few = cli("evaluate", library, "--model", model)
+    assert few.exit_code == 2 and "measured σ_BRDF with 1 MC samples; give --samples 2" in " ".join(few.output.split())
+    (model / "calibration.json").write_text(json.dumps({"fit": cal.as_dict(), "why_not": None}))  # before sigma_from
+    old = cli("predict", scan, "--model", model, "--out", tmp_path / "d")
+    assert old.exit_code == 0 and "does not say how its round measured σ_BRDF" in " ".join(old.output.split())
+    assert json.loads((tmp_path / "d" / scan.stem / "result.json").read_text())["expected_l_brdf"] is not None
+    for broken in ("[1, 2]", json.dumps({"fit": None, "sigma_from": {"samples": "many"}}),
+                   json.dumps({"fit": None, "sigma_from": {**how, "tile": -5}}),
+                   json.dumps({"fit": None, "sigma_from": {**how, "samples": True}}),
+                   json.dumps({"fit": {"a": 1}, "sigma_from": how}), json.dumps({"fit": "x"})):
         (model / "calibration.json").write_text(broken)
         bad = cli("predict", scan, "--model", model, "--out", tmp_path / "c")
         said = " ".join(bad.output.split())

@@ -146,39 +146,49 @@ def describe(cal: Calibration, sigma: float) -> str:
             f"{float(low):.3g}–{float(high):.3g})")
 
 
-def _load(path: Path) -> dict[str, Any] | None:
+#: How `umat-al predict` and `evaluate` measure σ_BRDF where no round says how.
+SIGMA_DEFAULTS: dict[str, int] = {"samples": 20, "tile": 512, "overlap": 64}
+#: The least value of each: what the CLI's options accept.
+_SIGMA_LEAST = {"samples": 0, "tile": 16, "overlap": 0}
+_FIT_KEYS = ("a", "b", "s", "dof", "n", "mean_x", "sxx", "level")
+
+
+def load(path: Path) -> tuple[Calibration | None, dict[str, int] | None]:
+    """The calibration a round wrote beside its model (umat_al.checkpoint.CALIBRATION; what
+    `pipelines.evaluation.calibrate` returns) and how that round measured σ_BRDF ("sigma_from":
+    samples, tile, overlap): (None, None) where there is no file; the calibration is None where
+    the round had no fit, the measure None in a file written before rounds recorded it.  A file
+    that is not one (bad JSON, a fit or a measure without its numbers) raises UmatError naming it."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        return None
+        return None, None
     except (OSError, ValueError) as e:
         raise UmatError(f"{path}: not a calibration file ({e})") from None
     if not isinstance(data, dict):
         raise UmatError(f"{path}: not a calibration file (a JSON object was expected)")
-    return data
+    fitted, measure = data.get("fit"), data.get("sigma_from")
+    if fitted is not None and not (isinstance(fitted, dict) and all(_number(fitted.get(k)) for k in _FIT_KEYS)):
+        raise UmatError(f"{path}: not a calibration file (its fit needs the numbers {', '.join(_FIT_KEYS)})")
+    if measure is not None and not (isinstance(measure, dict) and all(
+            isinstance(measure.get(k), int) and not isinstance(measure.get(k), bool) and measure[k] >= least
+            for k, least in _SIGMA_LEAST.items())):
+        raise UmatError(f"{path}: not a calibration file (sigma_from {measure!r} needs whole numbers samples >= 0, "
+                        f"tile >= 16, overlap >= 0)")
+    return (Calibration.from_dict(fitted) if fitted else None), measure
 
 
-def read(path: Path) -> Calibration | None:
-    """The calibration a round wrote beside its model (umat_al.checkpoint.CALIBRATION; what
-    `pipelines.evaluation.calibrate` returns), or None where there is none or it had no fit."""
-    fitted = (_load(path) or {}).get("fit")
-    return Calibration.from_dict(fitted) if fitted else None
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-#: How `umat-al predict` and `evaluate` measure σ_BRDF where no round says how.
-SIGMA_DEFAULTS: dict[str, int] = {"samples": 20, "tile": 512, "overlap": 64}
-
-
-def sigma_measure(path: Path, **given: int | None) -> tuple[dict[str, int], dict[str, int]]:
-    """How to measure σ_BRDF with the model whose calibration file is `path`: each setting of
-    SIGMA_DEFAULTS as `given` (None: not given), else as the round measured the σ_BRDF its
-    calibration reads ("sigma_from", written by `pipelines.evaluation.calibrate`), else the
+def sigma_measure(recorded: dict[str, int] | None, **given: int | None) -> tuple[dict[str, int], dict[str, int]]:
+    """How to measure σ_BRDF with a round's model: each setting of SIGMA_DEFAULTS as `given`
+    (None: not given), else as the round `recorded` it (`load`'s second value), else the
     default.  Returns (the settings, {setting: the round's value} for those given otherwise): a
     σ_BRDF measured otherwise (fewer MC samples shift it; other tiles change the maps) is not
     what the calibration maps to an expected error."""
-    recorded = (_load(path) or {}).get("sigma_from") or {}
-    if not isinstance(recorded, dict) or not all(isinstance(recorded.get(k, 1), int) for k in SIGMA_DEFAULTS):
-        raise UmatError(f"{path}: not a calibration file (sigma_from {recorded!r} is not whole numbers)")
+    recorded = recorded or {}
     how = {k: given[k] if given.get(k) is not None else recorded.get(k, default)
            for k, default in SIGMA_DEFAULTS.items()}
     return how, {k: recorded[k] for k in SIGMA_DEFAULTS if k in recorded and how[k] != recorded[k]}

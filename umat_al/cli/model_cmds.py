@@ -76,7 +76,7 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
             json_out: JsonOption = False) -> None:
     """Predict maps, σ maps, σ_BRDF and three re-renders for each scan; with a round's model (its
     run folder holds the calibration of σ_BRDF), the expected L_BRDF and its 80% interval too,
-    σ measured as the round measured it (samples and tiles; the calibration says how).
+    σ measured with the round's MC samples and tiles (the calibration says which).
 
     Example: umat-al predict scans/*.tif --model runs/small --out predictions --samples 20
     """
@@ -95,13 +95,17 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
         raise UmatError(f"no such scan file: {', '.join(missing)}")
     folders = {path: safe_child(out, path.stem) for path in scans}  # "...png" would write into out/..
     generator = load_generator(model)
-    cal = calibration.read(model / CALIBRATION)
-    how, differ = calibration.sigma_measure(model / CALIBRATION, samples=samples, tile=tile, overlap=overlap)
-    if cal is not None and differ and how["samples"] > 0:
+    cal, recorded = calibration.load(model / CALIBRATION)
+    how, differ = calibration.sigma_measure(recorded, samples=samples, tile=tile, overlap=overlap)
+    if cal is not None and how["samples"] > 0 and differ:
         err_console.print("no expected L_BRDF: the round calibrated σ_BRDF measured with "
                           + ", ".join(f"--{k} {v} (not {how[k]})" for k, v in differ.items())
                           + "; leave those options out to get it", highlight=False)
         cal = None
+    elif cal is not None and how["samples"] > 0 and recorded is None:
+        err_console.print(f"warning: {model / CALIBRATION} does not say how its round measured σ_BRDF (written "
+                          f"before rounds recorded it): the expected L_BRDF assumes σ as measured here (--samples "
+                          f"{how['samples']} --tile {how['tile']} --overlap {how['overlap']})", highlight=False)
     results = []
     for path in scans:
         result = save_prediction(generator, path, folders[path], **how, calibration=cal)
@@ -130,12 +134,14 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
     """Table-2 metrics and artifact rate on held-out materials, beside the trivial predictor's (flat
     normals, the training materials' mean roughness and specular) with the skill 1 − metric/trivial;
     and how well σ_BRDF tracks L_BRDF: Pearson, Spearman, AUSE against a random ranking's, top-k capture.
-    With a round's model, σ_BRDF and the maps are measured as the round measured them.
+    With a round's model, σ_BRDF is measured with the round's MC samples and tiles (its seed and
+    pixel grid are not the round's, so its values differ from the report's by the sampling noise).
 
     Example: umat-al evaluate library --model runs/small --json
     """
-    from umat_al.calibration import sigma_measure
+    from umat_al.calibration import load, sigma_measure
     from umat_al.checkpoint import CALIBRATION, load_generator
+    from umat_al.errors import UmatError
     from umat_al.data import read_library
     from umat_al.evaluation import evaluate_pairs, held_out_pairs, trivial_levels
 
@@ -149,7 +155,10 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
         err_console.print(f"[{done}/{total}] {row['code']}: L_BRDF {row['l_brdf']:.4f}{flat}, "
                           f"σ_BRDF {row['sigma_brdf']:.3f}", highlight=False)
 
-    how, _ = sigma_measure(model / CALIBRATION, samples=samples, tile=tile)
+    how, _ = sigma_measure(load(model / CALIBRATION)[1], samples=samples, tile=tile)
+    if how["samples"] < 2:
+        raise UmatError(f"{model / CALIBRATION}: its round measured σ_BRDF with {how['samples']} MC samples; "
+                        f"give --samples 2 or more")
     report = evaluate_pairs(generator, pairs, **how, trivial=trivial,
                             progress=None if json_out else show)
     report["model"] = generator.checkpoint
