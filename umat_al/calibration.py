@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +83,11 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Calibration:
-        return cls(**{k: data[k] for k in ("a", "b", "s", "dof", "n", "mean_x", "sxx", "level")})
+        return cls(**{k: data[k] for k in _FIT_KEYS})
+
+
+#: A fit's numbers, as calibration.json holds them (Calibration.as_dict).
+_FIT_KEYS = tuple(f.name for f in fields(Calibration))
 
 
 def fit(sigma: Any, l_brdf: Any, *, level: float = LEVEL, min_materials: int = MIN_MATERIALS) -> Calibration:
@@ -150,7 +154,6 @@ def describe(cal: Calibration, sigma: float) -> str:
 SIGMA_DEFAULTS: dict[str, int] = {"samples": 20, "tile": 512, "overlap": 64}
 #: The least value of each: what the CLI's options accept.
 _SIGMA_LEAST = {"samples": 0, "tile": 16, "overlap": 0}
-_FIT_KEYS = ("a", "b", "s", "dof", "n", "mean_x", "sxx", "level")
 
 
 def load(path: Path) -> tuple[Calibration | None, dict[str, int] | None]:

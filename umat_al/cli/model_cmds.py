@@ -141,8 +141,8 @@ def evaluate(data_dir: Annotated[Path, typer.Argument(help="Library folder with 
     """
     from umat_al.calibration import load, sigma_measure
     from umat_al.checkpoint import CALIBRATION, load_generator
-    from umat_al.errors import UmatError
     from umat_al.data import read_library
+    from umat_al.errors import UmatError
     from umat_al.evaluation import evaluate_pairs, held_out_pairs, trivial_levels
 
     generator = load_generator(model)

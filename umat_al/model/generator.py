@@ -35,7 +35,6 @@ from umat_al.model.blocks import LinearAttention, MobileViTBlock, ResBlock, pad_
 from umat_al.uncertainty import gather_pixels
 
 
-
 class Encoder(nn.Module):
     """(B,3,H,W) -> skips [(B,widths[i],H/2^i,W/2^i) for i < L] and bottleneck (B,widths[L],H/2^L,W/2^L).
 
