@@ -186,10 +186,37 @@ def test_height_normals_head_predicts_one_height_channel_and_valid_normals():
         assert torch.equal(clone(x), out)
 
 
-@pytest.mark.parametrize("height_normals", [False, True])
-def test_heads_at_gives_the_full_heads_at_those_pixels(height_normals):
+@pytest.mark.parametrize("shared_decoder", [False, True])
+def test_decoder_drop_samples_the_decoders_last_level(shared_decoder):
+    """With decoder_drop the heads run the decoders' last level: eval forward is trunk then heads,
+    the trunk stays deterministic, and samples differ even with no dropout left in the MLPs."""
     torch.manual_seed(0)
-    g = build_generator("tiny", height_normals=height_normals).eval()
+    g = build_generator("tiny", decoder_drop=0.2, p_drop=0.0, shared_decoder=shared_decoder).eval()
+    assert g.heads_read_full_image and not build_generator("tiny").heads_read_full_image
+    x = scans()
+    with torch.no_grad():
+        feats = g.trunk(x)
+        assert len(feats) == len(g.decoders)
+        assert all(f.shape == (2, 2 * g.config["widths"][0], *x.shape[-2:]) for f in feats)
+        out = g(x)
+        assert torch.equal(g.heads(feats), out) and torch.equal(g.heads(feats), g.heads(feats))
+        a, b = g.heads(feats, sample=True), g.heads(feats, sample=True)
+        clone = Generator(**json.loads(json.dumps(g.config))).eval()
+        clone.load_state_dict(g.state_dict())
+        assert torch.equal(clone(x), out)
+    assert not torch.equal(a, b)
+    assert torch.allclose(a[:, :3].norm(dim=1), torch.ones(()), atol=1e-5)
+
+
+def test_decoder_drop_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="decoder_drop=1.0"):
+        build_generator("tiny", decoder_drop=1.0)
+
+
+@pytest.mark.parametrize("options", [{}, {"height_normals": True}, {"decoder_drop": 0.2}])
+def test_heads_at_gives_the_full_heads_at_those_pixels(options):
+    torch.manual_seed(0)
+    g = build_generator("tiny", **options).eval()
     x = scans(1, 37, 29)
     index = torch.tensor([[0, 28, 36 * 29], [37 * 29 - 1, 5 * 29 + 7, 20 * 29 + 28]])  # corners, edges, inside
     with torch.no_grad():

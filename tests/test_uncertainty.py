@@ -285,3 +285,20 @@ def test_mc_on_a_pixel_grid_works_for_height_field_normals():
     assert grid.sigma_maps["normals"].shape == grid.pixel_index.shape
     assert float(grid.sigma_maps["normals"].mean()) == pytest.approx(float(at.mean()), rel=0.1)
     assert float(at.mean()) > 0
+
+
+def test_mc_with_decoder_dropout_spreads_where_the_heads_alone_do_not():
+    """decoder_drop puts dropout in the decoders' last level: with none left in the MLPs (p_drop 0)
+    the maps' σ is 0 without it and > 0 with it, on the pixel grid as on the full image, and the
+    grid's σ is the full image's at those pixels in distribution."""
+    torch.manual_seed(0)
+    x = scan(48)
+    still = mc_predict(build_generator("tiny", p_drop=0.0), x, samples=8, seed=0, pixels=256)
+    assert all(float(m.max()) == 0 for m in still.sigma_maps.values())
+    model = build_generator("tiny", p_drop=0.0, decoder_drop=0.2)
+    grid = mc_predict(model, x, samples=64, seed=0, pixels=256)
+    full = mc_predict(model, x, samples=64, seed=0)
+    at = gather_pixels(full.sigma_maps["normals"], grid.pixel_index)
+    assert all(float(m.min()) > 0 for m in (*grid.sigma_maps.values(), *full.sigma_maps.values()))
+    assert grid.sigma_brdf > still.sigma_brdf + 5
+    assert float(grid.sigma_maps["normals"].mean()) == pytest.approx(float(at.mean()), rel=0.1)

@@ -66,7 +66,8 @@ class Sampler(Protocol):
 
     # Optional: heads_at(feats, index, *, sample) -> the maps at the flat pixels `index` only, for
     # heads that are not pixel-wise (the generator's height-field normals); without it the heads
-    # must be pixel-wise and run on features gathered at `index`.
+    # must be pixel-wise and run on features gathered at `index`.  A model whose heads_at runs
+    # convolutions over the whole image first says so with heads_read_full_image = True.
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,7 +301,8 @@ def mc_predict(model: Sampler, x: torch.Tensor, *, samples: int = SAMPLES, chunk
                 heads = functools.partial(at, index=index)
             _check_pixelwise(heads, feats, gather_pixels(prediction, index))
         if chunk is None:
-            pixels_run = height * width if index is None else index.numel()
+            full = index is None or getattr(model, "heads_read_full_image", False)
+            pixels_run = height * width if full else index.numel()
             per_sample = 8 * sum(f.shape[1] * pixels_run * f.element_size() for f in feats)
             chunk = max(1, min(samples, HEAD_BYTES // max(per_sample, 1)))
         draws = None

@@ -12,6 +12,10 @@ dropout training, in eval mode it is the deterministic prediction.  With `head_c
 each map has K independently initialised heads (`HeadEnsemble`): a sample is one of them, drawn
 per batch element, the prediction their mean; K = 1 is the paper's.  With `shared_decoder` one
 decoder feeds all three heads (a third of the decoders' cost; the paper has one per map).
+With `decoder_drop` p > 0 the decoders' last (full-resolution) level has dropout p on its input
+too: `trunk` stops before that level and `heads` runs it, so an MC sample also varies the
+features the MLPs read (the issue's "dropout in the decoders' last blocks"; head-only, p = 0, is
+the paper's and the default).
 
 Normals leave as (x, y, softplus(z)) / |·|: unit length and z > 0 by construction, smooth
 everywhere (an abs() would have a kink at z = 0, a clamp would have no gradient below it).
@@ -82,9 +86,13 @@ class Decoder(nn.Module):
         )
 
     def forward(self, skips: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
-        for up, level, skip in zip(self.ups, self.levels, reversed(skips)):
+        return self.levels[-1](self.before_last(skips, h))
+
+    def before_last(self, skips: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
+        """The last (full-resolution) level's input: the upsampled features with the first skip."""
+        for up, level, skip in zip(self.ups[:-1], self.levels[:-1], reversed(skips[1:])):
             h = level(torch.cat([up(h), skip], dim=1))
-        return h
+        return torch.cat([self.ups[-1](h), skips[0]], dim=1)
 
 
 class Head(nn.Module):
@@ -152,19 +160,21 @@ class Generator(nn.Module):
                  vit_dim: int = 64, vit_depth: int = 2, vit_heads: int = 2, vit_dim_head: int = 32,
                  vit_patch: int = 2, head_hidden: int = 32, head_layers: int = 2, p_drop: float = 0.2,
                  head_count: int = 1, shared_decoder: bool = False, attention: bool = True,
-                 height_normals: bool = False):
+                 height_normals: bool = False, decoder_drop: float = 0.0):
         super().__init__()
         widths = tuple(int(w) for w in widths)
-        if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0 or head_count < 1:
-            raise ValueError(f"Generator: need >= 2 widths, blocks >= 1, 0 <= p_drop < 1, head_count >= 1; got "
-                             f"widths={widths}, blocks={blocks}, p_drop={p_drop}, head_count={head_count}")
+        if len(widths) < 2 or blocks < 1 or not 0.0 <= p_drop < 1.0 or head_count < 1 or not 0.0 <= decoder_drop < 1.0:
+            raise ValueError(f"Generator: need >= 2 widths, blocks >= 1, 0 <= p_drop < 1, head_count >= 1, "
+                             f"0 <= decoder_drop < 1; got widths={widths}, blocks={blocks}, p_drop={p_drop}, "
+                             f"head_count={head_count}, decoder_drop={decoder_drop}")
         self.config: dict[str, Any] = dict(
             in_channels=in_channels, widths=list(widths), blocks=blocks, groups=groups, attn_heads=attn_heads,
             attn_dim_head=attn_dim_head, attn_tokens=attn_tokens, vit_dim=vit_dim, vit_depth=vit_depth,
             vit_heads=vit_heads, vit_dim_head=vit_dim_head, vit_patch=vit_patch, head_hidden=head_hidden,
             head_layers=head_layers, p_drop=p_drop, head_count=head_count, shared_decoder=shared_decoder,
-            attention=attention, height_normals=bool(height_normals))
+            attention=attention, height_normals=bool(height_normals), decoder_drop=float(decoder_drop))
         self.height_normals = bool(height_normals)
+        self.decoder_drop = float(decoder_drop)
         self.p_drop = p_drop
         self.in_channels = in_channels
         self.multiple = 2 ** (len(widths) - 1) * vit_patch
@@ -187,13 +197,32 @@ class Generator(nn.Module):
         if x.ndim != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"Generator expects scans of shape (B,{self.in_channels},H,W), got {tuple(x.shape)}")
 
+    @property
+    def heads_read_full_image(self) -> bool:
+        """True iff `heads_at` runs convolutions over the whole image before it gathers its pixels
+        (`decoder_drop`): MC Dropout sizes its chunks of samples by the full image then."""
+        return self.decoder_drop > 0
+
     def trunk(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Scan (B,3,H,W) -> deterministic features [normals, roughness, specular], each (B,widths[0],H,W)."""
+        """Scan (B,3,H,W) -> deterministic features [normals, roughness, specular], each (B,widths[0],H,W).
+        With `decoder_drop` the features stop before the decoders' last level, one per decoder,
+        each (B,2·widths[0],H,W): `heads` runs that level, with dropout on its input when sampling."""
         self._check(x)
         height, width = x.shape[-2:]
         skips, h = self.encoder(pad_to_multiple(x, self.multiple))
+        if self.decoder_drop:
+            return [decoder.before_last(skips, h)[..., :height, :width] for decoder in self.decoders]
         feats = [decoder(skips, h)[..., :height, :width] for decoder in self.decoders]
         return feats * len(MAPS) if len(feats) == 1 else feats
+
+    def _features(self, feats: list[torch.Tensor], sample: bool) -> list[torch.Tensor]:
+        """The MLPs' inputs, one per map: the trunk's features, or with `decoder_drop` the decoders'
+        last levels run on them, dropout on their input iff `sample` (one mask per decoder)."""
+        if not self.decoder_drop:
+            return feats
+        out = [decoder.levels[-1](F.dropout(f, self.decoder_drop, training=sample))
+               for decoder, f in zip(self.decoders, feats)]
+        return out * len(MAPS) if len(out) == 1 else out
 
     def _finish(self, vector: bool, raw: torch.Tensor) -> torch.Tensor:
         if not vector:
@@ -201,7 +230,9 @@ class Generator(nn.Module):
         return normals_from_height(raw) if self.height_normals else to_normals(raw)
 
     def heads(self, feats: list[torch.Tensor], *, sample: bool = False) -> torch.Tensor:
-        """Trunk features -> maps (B,5,H,W); dropout in the MLPs iff `sample`."""
+        """Trunk features -> maps (B,5,H,W); dropout in the MLPs (and the decoders' last level, with
+        `decoder_drop`) iff `sample`."""
+        feats = self._features(feats, sample)
         return torch.cat([self._finish(m.vector, head(f, sample=sample))
                           for m, head, f in zip(MAPS, self.mlps, feats)], dim=1)
 
@@ -209,7 +240,9 @@ class Generator(nn.Module):
         """The maps (B,5,gh,gw) at the flat pixel `index` (gh,gw) of full-size trunk features, as
         `heads(feats)` gives them there, the heads run on those pixels only (MC Dropout's grid).
         A height-field normal is its four neighbours' height differences: the normals' head runs
-        on those neighbours, differenced as `normals_from_height` does (one-sided at the border)."""
+        on those neighbours, differenced as `normals_from_height` does (one-sided at the border).
+        With `decoder_drop` the decoders' last level runs on the whole image first."""
+        feats = self._features(feats, sample)
         height, width = feats[0].shape[-2:]
         outs = []
         for m, head, f in zip(MAPS, self.mlps, feats):
