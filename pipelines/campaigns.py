@@ -131,7 +131,7 @@ def create_campaign(cat: Catalog, name: str, *, strategy: str = DEFAULT_STRATEGY
         raise UmatError(f"--steps {steps}: training needs at least 1 step")
     if labels not in LABEL_MODES:
         raise UmatError(f"labels {labels!r}: expected one of {', '.join(LABEL_MODES)}")
-    check_settings(settings or {})
+    check_settings(settings or {}, preset=preset)
     get_strategy(strategy, params=(settings or {}).get("strategy_params"))
     with cat.transaction(actor=actor) as tx:
         if tx.session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:

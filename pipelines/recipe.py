@@ -134,8 +134,10 @@ def validation_split(camp: Campaign, pairs: list) -> tuple[list, list]:
         raise UmatError(f"campaign {camp.name}: {e}") from None
 
 
-def check_settings(settings: dict[str, Any]) -> None:
-    """Refuse campaign settings that cannot work, before anything is trained (UmatError)."""
+def check_settings(settings: dict[str, Any], *, preset: str = "tiny") -> None:
+    """Refuse campaign settings that cannot work, before anything is trained (UmatError); the
+    generator's (`train.generator`) are checked by building the `preset`'s generator with them."""
+    from umat_al.model.presets import build_generator
     from umat_al.train import TrainConfig
 
     merged = {**DEFAULTS, **settings}
@@ -159,9 +161,16 @@ def check_settings(settings: dict[str, Any]) -> None:
         raise UmatError(f"setting stopping={merged['stopping']!r}: whether the campaign stops by its rule, "
                         f"expected true or false")
     try:
-        TrainConfig(**{**ROUND_TRAIN, **merged["train"]})
+        config = TrainConfig(**{**ROUND_TRAIN, **merged["train"]})
     except TypeError as e:
         raise UmatError(f"setting train: {e}") from None
+    if not isinstance(config.generator, dict):
+        raise UmatError(f"setting train.generator={config.generator!r}: the generator's options, expected a JSON "
+                        f"object such as {{\"p_drop\": 0.2}}")
+    try:
+        build_generator(preset, **config.generator)
+    except (TypeError, ValueError) as e:
+        raise UmatError(f"setting train.generator: {e}") from None
 
 
 def round_training(camp: Campaign, pairs: list, *, seed: int | None = None):

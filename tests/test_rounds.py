@@ -485,6 +485,9 @@ def test_set_parses_settings_and_refuses_unknown_ones():
                                                ({"min_steps": 0}, "min_steps=0"),
                                                ({"train": {"schedule": "sometimes"}}, "schedule"),
                                                ({"train": {"nonsense": 1}}, "nonsense"),
+                                               ({"train": {"generator": {"decoder_drop": 1.5}}}, "decoder_drop=1.5"),
+                                               ({"train": {"generator": {"widthz": [8, 16]}}}, "widthz"),
+                                               ({"train": {"generator": [8, 16]}}, "expected a JSON object"),
                                                ({"strategy_params": {"penalty": 1}}, "takes no parameter 'penalty'"),
                                                ({"strategy_params": [1]}, "expected a JSON object")])
 def test_settings_that_cannot_work_are_refused_at_create(tmp_path, settings, message):
