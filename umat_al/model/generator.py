@@ -206,7 +206,8 @@ class Generator(nn.Module):
     def trunk(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Scan (B,3,H,W) -> deterministic features [normals, roughness, specular], each (B,widths[0],H,W).
         With `decoder_drop` the features stop before the decoders' last level, one per decoder,
-        each (B,2·widths[0],H,W): `heads` runs that level, with dropout on its input when sampling."""
+        each (B,2·widths[0],H,W), cropped to the scan: `heads` runs that level, with dropout on its
+        input when sampling."""
         self._check(x)
         height, width = x.shape[-2:]
         skips, h = self.encoder(pad_to_multiple(x, self.multiple))
