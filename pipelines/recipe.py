@@ -134,9 +134,12 @@ def validation_split(camp: Campaign, pairs: list) -> tuple[list, list]:
         raise UmatError(f"campaign {camp.name}: {e}") from None
 
 
-def check_settings(settings: dict[str, Any], *, preset: str = "tiny") -> None:
+def check_settings(settings: dict[str, Any], *, preset: str) -> None:
     """Refuse campaign settings that cannot work, before anything is trained (UmatError); the
-    generator's (`train.generator`) are checked by building the `preset`'s generator with them."""
+    generator's (`train.generator`) are checked by building the `preset`'s generator with them
+    on the meta device (shapes only: nothing allocated or initialised)."""
+    import torch
+
     from umat_al.model.presets import build_generator
     from umat_al.train import TrainConfig
 
@@ -168,7 +171,8 @@ def check_settings(settings: dict[str, Any], *, preset: str = "tiny") -> None:
         raise UmatError(f"setting train.generator={config.generator!r}: the generator's options, expected a JSON "
                         f"object such as {{\"p_drop\": 0.2}}")
     try:
-        build_generator(preset, **config.generator)
+        with torch.device("meta"):
+            build_generator(preset, **config.generator)
     except (TypeError, ValueError) as e:
         raise UmatError(f"setting train.generator: {e}") from None
 

@@ -103,6 +103,7 @@ def test_unknown_strategy_lists_the_known_ones(catalog):
     (["--steps", "0"], "at least 1 step"),
     (["--labels", "mine"], "labels 'mine'"),
     (["--set", "colour=red"], "unknown setting"),
+    (["--set", 'train.generator={"decoder_drop":1.5}'], "decoder_drop=1.5"),
 ])
 def test_other_bad_settings_are_refused(catalog, args, message):
     r = cli(catalog, "campaign", "create", "lab", *args)
