@@ -181,8 +181,12 @@ def trained_by_sibling(cat: Catalog, up: Upcoming, siblings: list[str]) -> Path 
 
 def training_sibling(cat: Catalog, up: Upcoming, siblings: list[str]) -> str | None:
     """A sibling that another process is training the very same model for right now, if any."""
-    return next((r.campaign for r in sibling_rounds(cat, up, siblings)
-                 if r.state == "training" and r.model is None and r.leased), None)
+    return next((r.campaign for r in sibling_rounds(cat, up, siblings) if _in_training(r)), None)
+
+
+def _in_training(r: SiblingRound) -> bool:
+    """Whether another process is training the sibling's round now (no model yet, campaign leased)."""
+    return r.state == "training" and r.model is None and r.leased
 
 
 def wait_for_sibling(cat: Catalog, up: Upcoming, siblings: list[str], *, poll: float | None = None) -> Path | None:
@@ -190,9 +194,10 @@ def wait_for_sibling(cat: Catalog, up: Upcoming, siblings: list[str], *, poll: f
 
     None as soon as no sibling has it and none is training it (then the campaign trains its own).
     """
-    while True:
-        source = trained_by_sibling(cat, up, siblings)
-        if source is not None or training_sibling(cat, up, siblings) is None:
+    while True:  # both questions asked of one reading: a sibling that finishes in between is not missed
+        rounds = sibling_rounds(cat, up, siblings)
+        source = next((r.model for r in rounds if _usable(r.model)), None)
+        if source is not None or not any(_in_training(r) for r in rounds):
             return source
         time.sleep(POLL_S if poll is None else poll)
 
@@ -200,8 +205,10 @@ def wait_for_sibling(cat: Catalog, up: Upcoming, siblings: list[str], *, poll: f
 def being_trained(cat: Catalog, name: str, siblings: list[str]) -> bool:
     """Whether another process is training, for a sibling, the model the campaign trains next."""
     plan = upcoming(cat, name, siblings)
-    return bool(plan) and trained_by_sibling(cat, plan[0], siblings) is None \
-        and training_sibling(cat, plan[0], siblings) is not None
+    if not plan:
+        return False
+    rounds = sibling_rounds(cat, plan[0], siblings)
+    return not any(_usable(r.model) for r in rounds) and any(_in_training(r) for r in rounds)
 
 
 def reuse(cat: Catalog, name: str, siblings: list[str], *, wait: bool = False, log=lambda _: None) -> int:

@@ -30,7 +30,7 @@ from pipelines.seed_stats import bootstrap_mean, match_share, over_seeds, paired
 from pipelines.workspace import round_dir, runs_dir
 from umat_al.cli import app
 
-pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
+pytestmark = [pytest.mark.slow, pytest.mark.figures]  # trains models: `./run test -m "not slow"` leaves it out
 
 runner = CliRunner()
 #: A 12-material round has no family to spare for a validation carve-out: val_fraction 0.
@@ -343,10 +343,14 @@ def test_worker_processes_give_the_same_rounds(seeded, experiment):
         assert [p["test"]["l_brdf"] for p in a] == pytest.approx([p["test"]["l_brdf"] for p in b], abs=1e-6)
 
 
-def test_a_campaign_waits_for_the_model_a_sibling_is_training_in_another_process(library, tmp_path, monkeypatch):
+@pytest.mark.parametrize("finish", ["later", "between_reads"])
+def test_a_campaign_waits_for_the_model_a_sibling_is_training_in_another_process(library, tmp_path, monkeypatch,
+                                                                                  finish):
     """The protocol between workers, staged by hand: sibling A has made its cold start and is
     training round 1 under another process's lease; B's round 1 will train on the same pick, so
-    B waits, then adopts A's model as soon as its Checkpoint row is there."""
+    B waits, then adopts A's model as soon as its Checkpoint row is there. `between_reads`: A
+    finishes right after B has looked for a finished model and before it asks whether A is still
+    training (a race CI once hit); B must still wait for it, not train its own."""
     import threading
     from datetime import datetime, timedelta, timezone
 
@@ -396,10 +400,25 @@ def test_a_campaign_waits_for_the_model_a_sibling_is_training_in_another_process
             s.get(Round, round_id).checkpoint_id = ck.id
             s.commit()
 
-    timer = threading.Timer(0.3, finish_training)
-    timer.start()
-    assert shared_models.wait_for_sibling(cat, planned[0], siblings, poll=0.05) == run
-    timer.join()
+    if finish == "later":
+        timer = threading.Timer(0.3, finish_training)
+        timer.start()
+        assert shared_models.wait_for_sibling(cat, planned[0], siblings, poll=0.05) == run
+        timer.join()
+    else:
+        usable, calls = shared_models._usable, []
+
+        def usable_then_finish(path):
+            found = usable(path)
+            if not calls:
+                calls.append(path)
+                finish_training()
+            return found
+
+        monkeypatch.setattr(shared_models, "_usable", usable_then_finish)
+        assert shared_models.wait_for_sibling(cat, planned[0], siblings, poll=0.05) == run
+        assert calls == [None]  # A had no model at B's first look
+        monkeypatch.setattr(shared_models, "_usable", usable)
     assert shared_models.reuse(cat, "w-random-s0", siblings) == 1
     copy = model_dir(cat, "w-random-s0", 1)
     assert (copy / "checkpoints" / "LATEST").read_text() == "step-0000010\n" and (copy / "config.json").is_file()
