@@ -33,6 +33,7 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "both_backends: run on SQLite and on PostgreSQL (tests/conftest.py)")
     config.addinivalue_line("markers", "sqlite_only: in a both_backends module, SQLite only")
     config.addinivalue_line("markers", "postgresql: the PostgreSQL variant of a both_backends test")
+    config.addinivalue_line("markers", "figures: round reports drawn with their figures (tests/conftest.py)")
 
 
 def pytest_generate_tests(metafunc):
@@ -40,6 +41,19 @@ def pytest_generate_tests(metafunc):
     if "backend" in metafunc.fixturenames and marked and not metafunc.definition.get_closest_marker("sqlite_only"):
         metafunc.parametrize("backend", [pytest.param(BACKENDS[0]),
                                          pytest.param(BACKENDS[1], marks=pytest.mark.postgresql)], indirect=True)
+
+
+@pytest.fixture(autouse=True)
+def report_figures(request, monkeypatch):
+    """Reports written in this process build their matplotlib figures but do not draw them
+    (drawing is about 4.6 s a round report on this machine, a third of a round test's time),
+    unless the test or its module is marked `figures`: the modules that look at the figures are
+    (test_report*, test_experiment).  The reports of module-scoped fixtures and of CLI
+    subprocesses are always drawn whole."""
+    if request.node.get_closest_marker("figures") is None:
+        import pipelines.plots
+
+        monkeypatch.setattr(pipelines.plots, "_uri", lambda fig: None)
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -24,7 +24,7 @@ from pipelines.report import ReportUnavailable, find_round, write_round_report
 from pipelines.workspace import round_dir
 from umat_al.cli import app
 
-pytestmark = pytest.mark.slow  # renders whole reports (matplotlib) of a hand-built catalog
+pytestmark = [pytest.mark.slow, pytest.mark.figures]  # renders whole reports (matplotlib) of a hand-built catalog
 FAMILIES = ("plain", "jersey", "leather")
 POOL = [f"P{i:02d}" for i in range(1, 13)]
 TEST = [f"T{i:02d}" for i in range(1, 7)]

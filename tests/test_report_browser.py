@@ -19,7 +19,7 @@ from test_report import build_lab  # noqa: E402  (the hand-built catalog of test
 CHROMIUM = next((p for p in (shutil.which("chromium"), shutil.which("chromium-browser"),
                              shutil.which("google-chrome")) if p), None)
 pytestmark = [pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH (apt-get install -y chromium)"),
-              pytest.mark.slow]
+              pytest.mark.slow, pytest.mark.figures]
 
 
 def chromium(tmp_path, *args: str) -> subprocess.CompletedProcess:

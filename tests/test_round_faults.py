@@ -77,6 +77,7 @@ def finished_round1(cat) -> Round:
         return r
 
 
+@pytest.mark.sqlite_only  # the resume is from the run folder; a kill's rows are checked on both (scoring)
 def test_sigkill_during_training_resumes_from_the_last_checkpoint(lab):
     proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "train:120"})
     wait_for("the first checkpoint", (round_folder(lab, 1) / "model/checkpoints/LATEST").is_file, proc)

@@ -172,6 +172,7 @@ def test_cold_start_is_seeded(tmp_path, library, backend):
     assert selections(a) == selections(b)
 
 
+@pytest.mark.sqlite_only  # what it checks is the first round's plan, not the catalog
 def test_enough_labels_skips_the_cold_start(tmp_path, library, backend):
     rows = manifest_rows(library)
     pool = sorted(set(rows) - {next(c for c in sorted(rows) if rows[c]["family"] == f) for f in TEST_FAMILIES})
@@ -234,6 +235,7 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
     assert st["campaign_done"] is True and st["state"] == "done"
 
 
+@pytest.mark.sqlite_only  # a campaign runs to done on both backends (above); this is the plan after it
 def test_extending_a_done_campaign_picks_from_its_last_scores_and_goes_on(tmp_path, library, backend):
     """`campaign extend`: the final round (done, its pool scored) goes back to selecting, picks for
     the new budget from the scores it has (none scored again), and the campaign runs on to it."""
@@ -420,6 +422,7 @@ def test_run_twice_does_nothing_twice(round1, tmp_path, backend):
         assert s.scalar(select(Campaign.lease_holder)) is None
 
 
+@pytest.mark.sqlite_only  # what it checks is the next round's pick, not the catalog
 def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library, backend):
     cat = make_lab(tmp_path, library, backend)
     assert cli(cat, "round", "run").exit_code == 0
