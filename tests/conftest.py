@@ -33,7 +33,7 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "both_backends: run on SQLite and on PostgreSQL (tests/conftest.py)")
     config.addinivalue_line("markers", "sqlite_only: in a both_backends module, SQLite only")
     config.addinivalue_line("markers", "postgresql: the PostgreSQL variant of a both_backends test")
-    config.addinivalue_line("markers", "figures: round reports drawn with their figures (tests/conftest.py)")
+    config.addinivalue_line("markers", "figures: a module whose reports are drawn with their figures (tests/conftest.py)")
 
 
 def pytest_generate_tests(metafunc):
@@ -43,17 +43,21 @@ def pytest_generate_tests(metafunc):
                                          pytest.param(BACKENDS[1], marks=pytest.mark.postgresql)], indirect=True)
 
 
-@pytest.fixture(autouse=True)
-def report_figures(request, monkeypatch):
+@pytest.fixture(autouse=True, scope="module")
+def report_figures(request):
     """Reports written in this process build their matplotlib figures but do not draw them
-    (drawing is about 4.6 s a round report on this machine, a third of a round test's time),
-    unless the test or its module is marked `figures`: the modules that look at the figures are
-    (test_report*, test_experiment).  The reports of module-scoped fixtures and of CLI
-    subprocesses are always drawn whole."""
-    if request.node.get_closest_marker("figures") is None:
-        import pipelines.plots
+    (drawing took 4.6 s a round report in session 11's slow spell, a third of a round test's time),
+    unless the module is marked `figures`: the modules that look at the figures are
+    (test_report*, test_experiment).  Module-scoped, so that the module's own fixtures' rounds
+    are drawn or not alike; the reports of CLI subprocesses are always drawn whole."""
+    if request.node.get_closest_marker("figures") is not None:
+        yield
+        return
+    import pipelines.plots
 
-        monkeypatch.setattr(pipelines.plots, "_uri", lambda fig: None)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipelines.plots, "_uri", lambda fig: None)
+        yield
 
 
 @pytest.fixture(autouse=True, scope="session")
