@@ -284,6 +284,7 @@ def round1(tmp_path_factory, library, backend) -> Path:
     return folder
 
 
+@pytest.mark.sqlite_only  # the metrics a round computes; rounds on PostgreSQL: the whole campaign's test
 def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, library, backend):
     """Round.metrics["test"] holds the trivial predictor's metrics (recomputed here from the
     library's maps of the round's training set), the skill and how well σ_BRDF tracks the error;
@@ -325,6 +326,7 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
     assert warned == bool(behind_trivial(test))
 
 
+@pytest.mark.sqlite_only  # the round's calibration, not the catalog
 def test_a_round_with_too_few_validation_materials_says_it_cannot_calibrate(round1, tmp_path, backend):
     cat = clone(round1, tmp_path, backend)
     with cat.session() as s:
@@ -397,6 +399,7 @@ def test_the_warning_names_each_metric_behind_the_trivial_predictor(skills, name
         assert warning is None
 
 
+@pytest.mark.sqlite_only  # the round's ranking, not the catalog
 def test_selection_follows_the_strategy(round1, tmp_path, backend):
     cat = clone(round1, tmp_path, backend)
     with cat.session() as s:
