@@ -174,19 +174,19 @@ def _usable(run: Path | None) -> bool:
         return False
 
 
+def _sibling_state(cat: Catalog, up: Upcoming, siblings: list[str]) -> tuple[Path | None, bool]:
+    """One reading of the siblings' rounds of `up`'s training: the run directory of a finished
+    model of it (or None), and whether another process is training it right now (a round in
+    training with no model yet, its campaign leased).  Both from the same reading, so that a
+    sibling finishing meanwhile is seen as one or the other, never as neither."""
+    rounds = sibling_rounds(cat, up, siblings)
+    finished = next((r.model for r in rounds if _usable(r.model)), None)
+    return finished, any(r.state == "training" and r.model is None and r.leased for r in rounds)
+
+
 def trained_by_sibling(cat: Catalog, up: Upcoming, siblings: list[str]) -> Path | None:
     """The run directory of a sibling's finished model of the very same training, if there is one."""
-    return next((r.model for r in sibling_rounds(cat, up, siblings) if _usable(r.model)), None)
-
-
-def training_sibling(cat: Catalog, up: Upcoming, siblings: list[str]) -> str | None:
-    """A sibling that another process is training the very same model for right now, if any."""
-    return next((r.campaign for r in sibling_rounds(cat, up, siblings) if _in_training(r)), None)
-
-
-def _in_training(r: SiblingRound) -> bool:
-    """Whether another process is training the sibling's round now (no model yet, campaign leased)."""
-    return r.state == "training" and r.model is None and r.leased
+    return _sibling_state(cat, up, siblings)[0]
 
 
 def wait_for_sibling(cat: Catalog, up: Upcoming, siblings: list[str], *, poll: float | None = None) -> Path | None:
@@ -194,10 +194,9 @@ def wait_for_sibling(cat: Catalog, up: Upcoming, siblings: list[str], *, poll: f
 
     None as soon as no sibling has it and none is training it (then the campaign trains its own).
     """
-    while True:  # both questions asked of one reading: a sibling that finishes in between is not missed
-        rounds = sibling_rounds(cat, up, siblings)
-        source = next((r.model for r in rounds if _usable(r.model)), None)
-        if source is not None or not any(_in_training(r) for r in rounds):
+    while True:
+        source, training = _sibling_state(cat, up, siblings)
+        if source is not None or not training:
             return source
         time.sleep(POLL_S if poll is None else poll)
 
@@ -207,8 +206,8 @@ def being_trained(cat: Catalog, name: str, siblings: list[str]) -> bool:
     plan = upcoming(cat, name, siblings)
     if not plan:
         return False
-    rounds = sibling_rounds(cat, plan[0], siblings)
-    return not any(_usable(r.model) for r in rounds) and any(_in_training(r) for r in rounds)
+    source, training = _sibling_state(cat, plan[0], siblings)
+    return source is None and training
 
 
 def reuse(cat: Catalog, name: str, siblings: list[str], *, wait: bool = False, log=lambda _: None) -> int:
