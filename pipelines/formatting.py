@@ -93,3 +93,12 @@ def render_template(template: str, **context: Any) -> str:
     env.filters["change"] = fmt_pct_change
     env.filters["when"] = fmt_when
     return env.get_template(template).render(**context)
+
+
+def trained_on(n_measured: int | None, n_validation: int | None, budget: float | None = None) -> str:
+    """How the round report and `round run` say what a round trained on: its measured materials
+    (`budget` % of the pool), those it fitted and those it held out to choose its checkpoint."""
+    said = f"trained on {fmt(n_measured)} measured materials" + (f", {fmt(budget)}% of the pool" if budget is not None else "")
+    if not n_validation:
+        return said
+    return f"{said} ({fmt(n_measured - n_validation)} fitted, {fmt(n_validation)} held out to choose the checkpoint)"

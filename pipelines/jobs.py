@@ -38,7 +38,7 @@ from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score, Selection
 from pipelines.campaigns import Pool, pool, target_count
 from pipelines.evaluation import calibrate, pool_means, test_metrics, uncertainty
-from pipelines.formatting import json_safe
+from pipelines.formatting import json_safe, trained_on
 from pipelines.lease import Lease
 from pipelines.map_columns import score_columns, score_sigmas
 from pipelines.previews import render_previews
@@ -202,8 +202,9 @@ def train(step: Step) -> str:
         r.checkpoint_id = ck.id
         r.timings = _timings(r, train_s=time.perf_counter() - t0)
         tx.event("round.trained", f"{camp.name}/{r.index}", checkpoint=ck.path, step=ck.step, n_train=len(pairs))
-    chosen = f", best on {len(val)} validation materials at step {ident['step']}" if val else ""
-    return f"round {rnd.index}: trained on {len(fit)} materials for {result.step} of {config.steps} steps{chosen}"
+    return f"round {rnd.index}: {trained_on(len(pairs), len(val))} for {result.step} of {config.steps} steps" + (
+        f", best at step {ident['step']}" if val else "")
+
 
 
 def load_model(step: Step, rnd: Round):
@@ -268,7 +269,7 @@ def evaluate(step: Step) -> str:
     metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
     metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
     write_json_atomic(Path(ck.path) / CALIBRATION, json_safe(metrics["calibration"]))
-    metrics = json_safe({"n_train": len(codes), "budget": rnd.budget, **metrics,
+    metrics = json_safe({"n_train": len(codes), "n_validation": len(val), "budget": rnd.budget, **metrics,
                       "train_curve": train_curve(Path(ck.path)),
                       "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
                                 "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}})

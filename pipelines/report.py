@@ -32,7 +32,8 @@ from catalog.models import Campaign, Family, Material, Measurement, Round, Scan,
 from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import get_campaign, is_cold_start, next_budget, pool
-from pipelines.formatting import dump_json, fmt, fmt_pct_change, is_number, pct_change, render_template
+from pipelines.formatting import (dump_json, fmt, fmt_pct_change, is_number, pct_change, render_template,
+                                  trained_on)
 from pipelines.round_metrics import FIRST_TEST_AT, behind_trivial, round_calibration
 from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
@@ -180,7 +181,7 @@ def _summary(d: dict) -> str:
         state = r["state"] + (f": {r['error']}" if r.get("error") else "")
         return f"{head}: not evaluated yet (state: {state})."
     test = m.get("test", {})
-    parts = [f"trained on {fmt(m.get('n_train'))} materials ({fmt(r['budget'])}% of the pool)"]
+    parts = [trained_on(m.get("n_train"), m.get("n_validation"), r["budget"])]
     n_test = len(m.get("per_material", []))
     lb = f"L_BRDF on {n_test} test materials {fmt(test.get('l_brdf'))}"
     if d["previous"] is not None:
@@ -242,7 +243,8 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
                       "finished_at": rnd.finished_at.isoformat() if rnd.finished_at else None,
                       "rounds_in_campaign": len(camp.rounds)},
             "counts": _counts(s, camp),
-            "metrics": {"n_train": metrics.get("n_train"), "test": dict(metrics.get("test") or {}),
+            "metrics": {"n_train": metrics.get("n_train"), "n_validation": metrics.get("n_validation"),
+                        "test": dict(metrics.get("test") or {}),
                         "per_material": list(metrics.get("per_material") or []),
                         "sparsification": metrics.get("sparsification")} if metrics else None,
             "behind_trivial": behind_trivial(metrics.get("test") or {}),

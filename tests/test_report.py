@@ -61,7 +61,7 @@ def _metrics(rng: random.Random, *, n_train: int, budget: float, level: float, p
         quality = sigma_brdf_quality(per)
         extra["sparsification"] = quality.pop("sparsification")
         test.update(quality)
-    return {"n_train": n_train, "budget": budget, "test": test, "per_material": per, **extra,
+    return {"n_train": n_train, "n_validation": n_train // 3, "budget": budget, "test": test, "per_material": per, **extra,
             "embedding": {"method": "pca", "points": points},
             "train_curve": [{"step": s, "loss_g": 1.0 / (1 + s), "loss_d": 0.7 - 0.001 * s} for s in range(0, 50, 5)],
             "model": {"preset": "tiny", "params": 123456, "checkpoint": "model/last.safetensors",
@@ -252,10 +252,12 @@ def test_summary_says_what_happened(written):
     change = f"{pct:+.0f}%".replace("-", "−")
     summary = data["summary"]
     assert summary.startswith("Round 1 of campaign lab")
-    assert "trained on 6 materials (50% of the pool)" in summary
+    assert "trained on 6 measured materials, 50% of the pool (4 fitted, 2 held out to choose the checkpoint)" in summary
     assert f"L_BRDF on 6 test materials {now:.4g} ({change} vs round 0)" in summary
     assert "picked 6 for measurement (to reach 100%)" in summary
     assert summary in html
+    assert ("the model was trained on 6 measured pool materials: fitted on 4, the other 2 held out to choose its "
+            "checkpoint.") in " ".join(html.split())
 
 
 def test_writing_twice_gives_the_same_files(written):
