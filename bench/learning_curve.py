@@ -13,7 +13,10 @@ evaluated on the test split beside the trivial predictor; `--set` changes campai
 `umat-al campaign create --set` does (e.g. `train.l1_warmup=0.8` to add the sharpening phase),
 and the results of other settings go to their own folder.  Each run's metrics are written to
 OUT/LIBNAME[-SETTINGS]/F-seedS.json as soon as it ends and its model stays beside it in F-seedS/,
-so a killed bench carries on where it stopped when run again.  Prints, per share, mean ± sd over the
+so a killed bench carries on where it stopped when run again.  A row records the settings `umat-al
+synth` made the library with and the commit it ran at; a row of another library in the same folder
+is refused.  The rows are small: `--out bench/results/learning-curve` keeps them in the repository
+(the models beside them are ignored by git), so a curve carries on across machines too.  Prints, per share, mean ± sd over the
 seeds of the test L_BRDF, angular error, Pearson(σ_BRDF, L_BRDF) and the coverage of the 80%
 interval of σ_BRDF's calibration (fitted on the run's validation carve-out, checked on the test
 split), and the ratio of the 100% values to the 10% ones.
@@ -25,6 +28,7 @@ import argparse
 import json
 import math
 import statistics
+import subprocess
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -89,6 +93,9 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     measured = subset(pool, share, seed)
     if result.is_file():
         row = json.loads(result.read_text())
+        if row.get("library", args.made) != args.made:
+            raise SystemExit(f"{result}: measured on another library ({row['library']}) than {args.library} "
+                             f"({args.made}); give another --out")
         if "coverage" not in row and run.is_dir():
             codes = set(row.get("validation") or _held_out(run))
             _, calibration = measure(camp, checkpoint.load_generator(run), test, measured,
@@ -104,10 +111,33 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
            "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
-           "train_s": round(train_s, 1), "threads": torch.get_num_threads(),
+           "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": CODE,
            **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
+
+
+def made_with(library: Path) -> dict | None:
+    """The settings `umat-al synth` made the library with (its synth.json), None for another library."""
+    try:
+        return json.loads((library / "synth.json").read_text())["settings"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def code_version() -> str | None:
+    """The commit this bench runs at (+ "-dirty" with uncommitted changes), None outside a git clone."""
+    try:
+        git = ["git", "-C", str(Path(__file__).resolve().parent)]
+        head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+        dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+CODE = code_version()
 
 
 def _held_out(run: Path) -> list[str]:
@@ -156,6 +186,7 @@ def main() -> None:
                     help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
     args = ap.parse_args()
     args.settings = parse_settings(args.options)
+    args.made = made_with(args.library)
     torch.set_num_threads(args.threads)
     shares = [float(v) for v in args.fractions.split(",")]
     seeds = [int(v) for v in args.seeds.split(",")]

@@ -16,11 +16,11 @@ TINY = ["--fractions", "50", "--seeds", "0", "--steps", "2", "--set", "min_steps
         "--set", "tile=64", "--set", "train.batch=2", "--set", "train.patch=32"]
 
 
-def bench(library: Path, out: Path) -> str:
+def bench(library: Path, out: Path, *, ok: bool = True) -> str:
     done = subprocess.run([sys.executable, str(BENCH), "--library", str(library), "--out", str(out), *TINY],
                           capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
-    assert done.returncode == 0, done.stderr
-    return done.stdout
+    assert (done.returncode == 0) == ok, done.stderr
+    return done.stdout if ok else done.stderr
 
 
 def test_learning_curve_trains_evaluates_and_calibrates_then_carries_on(synth_library, tmp_path):
@@ -42,3 +42,17 @@ def test_learning_curve_trains_evaluates_and_calibrates_then_carries_on(synth_li
     bench(library, tmp_path)
     again = json.loads(result.read_text())
     assert 0 <= again["coverage"] <= 1 and again["train_s"] == row["train_s"]  # not retrained
+    assert again["library"] == json.loads((library / "synth.json").read_text())["settings"]
+    assert again["library"]["n"] == 84 and again["library"]["size"] == 64 and again["code"]  # the commit
+
+
+def test_learning_curve_refuses_a_result_measured_on_another_library(synth_library, tmp_path):
+    library = synth_library(84, 64, 5)
+    settings = sorted(TINY[i + 1] for i, a in enumerate(TINY) if a == "--set")
+    out = tmp_path / "-".join([library.resolve().name, *settings])  # the bench's folder for these settings
+    out.mkdir()
+    other = {"n": 280, "size": 256, "seed": 0, "mix": "lab"}
+    (out / "50-seed0.json").write_text(json.dumps({"share": 50, "seed": 0, "library": other, "train_s": 1.0}))
+    said = bench(library, tmp_path, ok=False)
+    assert f"{out / '50-seed0.json'}: measured on another library" in said and "'mix': 'lab'" in said
+    assert not (out / "50-seed0").exists()  # refused before training
