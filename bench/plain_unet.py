@@ -1,7 +1,7 @@
 """The issue's plain residual U-Net, rebuilt outside the product, on a share of the pool.
 
     .venv/bin/python bench/plain_unet.py --library LIB [--share 20] [--seed 0] [--steps 870]
-        [--norm batch|group|none] [--threads 1]
+        [--norm batch|group|none] [--threads 1] [--minutes M] [--fitted]
 
 Issue 8 measured "a plain residual U-Net (2.7 M parameters, L1 on the 5 maps only, AdamW lr 2e-3
 with cosine decay, batch 16 of 64² crops)" at 0.244 / 15.8° on 51 materials after 3 minutes;
@@ -9,7 +9,10 @@ its layers were not given.  This one: residual blocks (3×3 conv, norm, ReLU, tw
 widths 32-64-128-256, max-pool down, transposed-conv up, 5 outputs (unit normals with z > 0,
 sigmoid roughness and specular), trained on the same family-stratified subset as
 bench/learning_curve.py (no validation carve-out), evaluated on the test split with whole-scan
-tiles.  Prints the test L_BRDF, angular error, roughness and specular L1.
+tiles.  Prints the test L_BRDF, angular error, roughness and specular L1; with `--fitted`, the same on
+the materials it was fitted on (what the model fits, not what it generalises to: bench/train_gap.py).
+`--minutes M` trains for M wall-minutes instead of a step count (the issue's "after 3 wall-minutes"),
+the cosine schedule then over the steps the first 20 took on average.
 """
 
 from __future__ import annotations
@@ -82,6 +85,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=870)
     ap.add_argument("--norm", choices=("batch", "group", "none"), default="batch")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--minutes", type=float, default=None, help="train this long instead of --steps")
+    ap.add_argument("--fitted", action="store_true", help="also measure on the materials it was fitted on")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     pool, test = split(read_library(args.library))
@@ -92,28 +97,37 @@ def main() -> None:
     print(f"plain U-Net ({args.norm} norm), {sum(p.numel() for p in model.parameters()):,} parameters, "
           f"{len(fit)} materials, {args.steps} steps", flush=True)
     opt = torch.optim.AdamW(model.parameters(), 2e-3)
-    warm = 20
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / warm) * 0.5
-                                              * (1 + math.cos(math.pi * min(i, args.steps) / args.steps)))
+    warm, steps = 20, args.steps
     gen = torch.Generator().manual_seed(args.seed)
     t0 = time.perf_counter()
-    for _ in range(args.steps):
+    i = 0
+    while i < steps:
+        lr = 2e-3 * min(1.0, (i + 1) / warm) * 0.5 * (1 + math.cos(math.pi * i / steps))
+        for group in opt.param_groups:
+            group["lr"] = lr
         x, y = data.sample(16, 64, generator=gen)
         err = (model(x.contiguous(memory_format=torch.channels_last)) - y).abs().mean(dim=(0, 2, 3))
         loss = err[:3].sum() / 3 + err[3] + err[4]
         opt.zero_grad()
         loss.backward()
         opt.step()
-        sched.step()
+        i += 1
+        if args.minutes is not None and i == warm:  # the budget in steps, at the pace of the first ones
+            steps = max(warm + 1, round(args.minutes * 60 / ((time.perf_counter() - t0) / warm)))
+            print(f"  {args.minutes:g} minutes at {(time.perf_counter() - t0) / warm:.3f} s/step: {steps} steps",
+                  flush=True)
     train_s = time.perf_counter() - t0
     model.eval()
-    with torch.no_grad():
-        rows = [table2(torch.from_numpy(mapio.read_maps(p.maps).to_array()), torch.from_numpy(np.ascontiguousarray(
-            predict_tiled(model, read_scan(p.scan).rgb, tile=256, overlap=32).maps, dtype=np.float32)))
-            for p in test]
-    print(f"trained {train_s:.0f} s; test ({len(test)} materials): "
-          + ", ".join(f"{k} {np.mean([r[k] for r in rows]):.4f}" for k in ("l_brdf", "angular_deg", "rough_l1",
-                                                                          "spec_l1")), flush=True)
+    groups = {"test": test, **({"fitted": fit} if args.fitted else {})}
+    print(f"trained {train_s:.0f} s, {i} steps", flush=True)
+    for name, members in groups.items():
+        with torch.no_grad():
+            rows = [table2(torch.from_numpy(mapio.read_maps(p.maps).to_array()), torch.from_numpy(np.ascontiguousarray(
+                predict_tiled(model, read_scan(p.scan).rgb, tile=256, overlap=32).maps, dtype=np.float32)))
+                for p in members]
+        print(f"{name} ({len(members)} materials): " + ", ".join(
+            f"{k} {np.mean([r[k] for r in rows]):.4f}" for k in ("l_brdf", "angular_deg", "rough_l1", "spec_l1")),
+            flush=True)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,19 @@ def test_learning_curve_trains_evaluates_and_calibrates_then_carries_on(synth_li
     assert again["library"] == json.loads((library / "synth.json").read_text())["settings"]
     assert again["library"]["n"] == 84 and again["library"]["size"] == 64 and again["code"]  # the commit
 
+    # bench/train_gap.py scores the same run on its fitted, validation and test materials; on the
+    # test split it agrees with the learning curve's own numbers.
+    gap = subprocess.run([sys.executable, str(BENCH.parent / "train_gap.py"), "--library", str(library),
+                          str(result.with_suffix("")), "--tile", "64", "--overlap", "16"],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    assert gap.returncode == 0, gap.stderr
+    lines = {line.split()[0]: line for line in gap.stdout.splitlines()[1:]}
+    assert set(lines) == {"fitted", "validation", "test"}
+    assert f"n={row['n_fit']} " in lines["fitted"] and f"n={row['n_val']} " in lines["validation"]
+    assert f"n={len(test)} " in lines["test"]
+    assert f"l_brdf {row['l_brdf']:.4f} (trivial {row['trivial_l_brdf']:.4f})" in lines["test"]
+    assert f"angular_deg {row['angular_deg']:.4f} (trivial {row['trivial_angular_deg']:.4f})" in lines["test"]
+
 
 def test_learning_curve_refuses_a_result_measured_on_another_library(synth_library, tmp_path):
     library = synth_library(84, 64, 5)
