@@ -146,7 +146,8 @@ def _held_out(run: Path) -> list[str]:
 
 
 def summary(rows: list[dict]) -> list[str]:
-    """Mean ± sd over seeds per share, and the 100%/10% ratios where both were run."""
+    """Mean ± sd over seeds per share (the mean alone from one seed), and the ratios of the largest
+    share's means to the smallest's (100% / 10% for the whole curve)."""
     by_share = defaultdict(list)
     for r in rows:
         by_share[r["share"]].append(r)
@@ -160,8 +161,8 @@ def summary(rows: list[dict]) -> list[str]:
                 cells.append(f"{key} —")
                 continue
             means[share, key] = statistics.mean(vals)
-            sd = statistics.stdev(vals) if len(vals) > 1 else float("nan")
-            cells.append(f"{key} {means[share, key]:.4f} ± {sd:.4f}")
+            sd = f" ± {statistics.stdev(vals):.4f}" if len(vals) > 1 else ""  # no spread from one seed
+            cells.append(f"{key} {means[share, key]:.4f}{sd}")
         cost = sum(r["train_s"] for r in group)
         lines.append(f"{share:>5g}%  n={group[0]['n_measured']:<4} seeds={len(group)}  " + "  ".join(cells)
                      + f"  train {cost:.0f} s")

@@ -69,3 +69,18 @@ def test_learning_curve_refuses_a_result_measured_on_another_library(synth_libra
     said = bench(library, tmp_path, ok=False)
     assert f"{out / '50-seed0.json'}: measured on another library" in said and "'mix': 'lab'" in said
     assert not (out / "50-seed0").exists()  # refused before training
+
+
+def test_the_summary_gives_a_spread_only_where_seeds_give_one():
+    sys.path.insert(0, str(BENCH.parent))
+    from learning_curve import summary
+
+    def row(share, seed, l_brdf, angular):
+        return {"share": share, "seed": seed, "n_measured": int(share), "l_brdf": l_brdf, "angular_deg": angular,
+                "train_s": 10.0}
+
+    lines = summary([row(10, 0, 0.30, 20.0), row(100, 0, 0.24, 14.0), row(100, 1, 0.26, 16.0)])
+    assert "nan" not in "\n".join(lines)
+    assert "l_brdf 0.3000  angular_deg 20.0000  skill_l_brdf —" in lines[0] and "seeds=1" in lines[0]
+    assert "l_brdf 0.2500 ± 0.0141  angular_deg 15.0000 ± 1.4142" in lines[1] and "train 20 s" in lines[1]
+    assert lines[2:] == ["angular_deg: 100% / 10% = 0.750", "l_brdf: 100% / 10% = 0.833"]
