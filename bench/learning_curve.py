@@ -111,7 +111,7 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
            "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
-           "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": CODE,
+           "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": args.code,
            **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
@@ -136,8 +136,6 @@ def code_version() -> str | None:
         return None
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
-
-CODE = code_version()
 
 
 def _held_out(run: Path) -> list[str]:
@@ -187,7 +185,7 @@ def main() -> None:
                     help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
     args = ap.parse_args()
     args.settings = parse_settings(args.options)
-    args.made = made_with(args.library)
+    args.made, args.code = made_with(args.library), code_version()
     torch.set_num_threads(args.threads)
     shares = [float(v) for v in args.fractions.split(",")]
     seeds = [int(v) for v in args.seeds.split(",")]

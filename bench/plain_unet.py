@@ -95,7 +95,8 @@ def main() -> None:
     torch.manual_seed(args.seed)
     model = PlainUNet(norm=args.norm).to(memory_format=torch.channels_last)
     print(f"plain U-Net ({args.norm} norm), {sum(p.numel() for p in model.parameters()):,} parameters, "
-          f"{len(fit)} materials, {args.steps} steps", flush=True)
+          f"{len(fit)} materials, " + (f"{args.minutes:g} minutes" if args.minutes is not None else f"{args.steps} steps"),
+          flush=True)
     opt = torch.optim.AdamW(model.parameters(), 2e-3)
     warm, steps = 20, args.steps
     gen = torch.Generator().manual_seed(args.seed)

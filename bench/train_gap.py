@@ -47,10 +47,17 @@ def scores(model, pairs, level: tuple[float, float], tile: int, overlap: int) ->
 
 def groups(run: Path, pool, test) -> dict[str, list]:
     """The run's fitted, validation and test materials (its heldout.json; the test split)."""
-    held = json.loads((run / checkpoint.HELDOUT).read_text())
+    try:
+        held = json.loads((run / checkpoint.HELDOUT).read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{run}: not a training run (its {checkpoint.HELDOUT} cannot be read: {e})") from None
     by_code = {p.code: p for p in pool}
-    fitted = [by_code[c] for c in held["train"]]
-    return {"fitted": fitted, "validation": [by_code[c] for c in held.get("held_out") or []], "test": test}
+    codes = {"fitted": held.get("train") or [], "validation": held.get("held_out") or []}
+    missing = sorted(c for group in codes.values() for c in group if c not in by_code)
+    if missing:
+        raise SystemExit(f"{run}: trained on {len(missing)} code(s) that are not in the library's pool "
+                         f"({', '.join(missing[:3])}…): another library?")
+    return {**{name: [by_code[c] for c in group] for name, group in codes.items()}, "test": test}
 
 
 def main() -> None:
@@ -63,8 +70,8 @@ def main() -> None:
     torch.set_num_threads(1)
     pool, test = split(read_library(args.library))
     for run in args.runs:
-        model = checkpoint.load_generator(run)
         parts = groups(run, pool, test)
+        model = checkpoint.load_generator(run)
         level = pool_means([p.maps for p in parts["fitted"] + parts["validation"]])  # as the bench's trivial
         print(run)
         for name, members in parts.items():

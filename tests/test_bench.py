@@ -84,3 +84,17 @@ def test_the_summary_gives_a_spread_only_where_seeds_give_one():
     assert "l_brdf 0.3000  angular_deg 20.0000  skill_l_brdf —" in lines[0] and "seeds=1" in lines[0]
     assert "l_brdf 0.2500 ± 0.0141  angular_deg 15.0000 ± 1.4142" in lines[1] and "train 20 s" in lines[1]
     assert lines[2:] == ["angular_deg: 100% / 10% = 0.750", "l_brdf: 100% / 10% = 0.833"]
+
+
+def test_train_gap_refuses_a_folder_that_is_not_a_run_of_this_library(synth_library, tmp_path):
+    library = synth_library(84, 64, 5)
+    gap = [sys.executable, str(BENCH.parent / "train_gap.py"), "--library", str(library)]
+    none = subprocess.run([*gap, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert none.returncode != 0 and f"{tmp_path}: not a training run" in none.stderr
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "heldout.json").write_text(json.dumps({"train": ["velvet-9999"], "held_out": []}))
+    before = sorted(p.name for p in other.iterdir())
+    wrong = subprocess.run([*gap, str(other)], capture_output=True, text=True, timeout=120)
+    assert wrong.returncode != 0 and "velvet-9999" in wrong.stderr and "another library?" in wrong.stderr
+    assert sorted(p.name for p in other.iterdir()) == before  # reads only
