@@ -238,7 +238,9 @@ class Checkpoint(Base):
 
 
 class Score(Base):
-    """A round's uncertainty for one pool scan: σ_BRDF, per-map σ, and the stored σ pixel map."""
+    """A round's uncertainty for one pool scan: σ_BRDF, per-map σ, the stored σ pixel map, and
+    the scan's embedding (the model's `Generator.embed` vector, a JSON list of floats; NULL in
+    rounds scored before embeddings were kept, or where it was not finite)."""
 
     __tablename__ = "scores"
     __table_args__ = (UniqueConstraint("round_id", "scan_id"),)
@@ -251,6 +253,7 @@ class Score(Base):
     sigma_rough: Mapped[float] = mapped_column(Float)
     sigma_spec: Mapped[float] = mapped_column(Float)
     map_sha256: Mapped[str | None] = mapped_column(SHA256)
+    embedding: Mapped[list[float] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = _created()
 
     round: Mapped[Round] = relationship(back_populates="scores")

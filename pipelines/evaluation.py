@@ -16,13 +16,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from pipelines.round_metrics import store_value
 from pipelines.workspace import shrink
 from umat_al import calibration, io, mapio
-from umat_al.evaluation import embed_scan, material_row, summarise
+from umat_al.evaluation import embed_scan, material_row, recorded_embeddings, summarise
 from umat_al.infer import predict_tiled
 from umat_al.maps import MAPS
+from umat_al.model.presets import build_generator
 from umat_al.metrics import stack_means
 
 
@@ -31,22 +33,62 @@ class Uncertainty:
     sigma_brdf: float
     sigma: dict[str, float]  # mean σ per map, keyed by the registry's names (umat_al.maps.MAPS)
     sigma_map: np.ndarray  # (h,w), shrunk for display
+    embedding: list[float] | None = None  # the scan's embedding as Score.embedding stores it
 
 
 def uncertainty(model, scan_path: Path, *, samples: int, tile: int, overlap: int, seed: int,
                 map_side: int, pixels: int = 0) -> Uncertainty:
-    """σ_BRDF, the per-map mean σ and the σ_BRDF pixel map of one scan (MC Dropout), predicted
-    tile by tile.  With `pixels` > 0, σ comes from a fixed-seed stratified grid of about that many
-    pixels over the whole scan, each tile sampling its share (umat_al.infer.predict_tiled,
-    `pixels=`): the ranking scalar at ~1.1-1.9x the cost of one forward instead of ~10x
-    (bench/bench_uncertainty.py, bench/bench_tiled.py), and σ maps at the grid's resolution,
-    enough for thumbnails."""
+    """σ_BRDF, the per-map mean σ, the σ_BRDF pixel map and the embedding of one scan (MC
+    Dropout), predicted tile by tile.  With `pixels` > 0, σ comes from a fixed-seed stratified
+    grid of about that many pixels over the whole scan, each tile sampling its share
+    (umat_al.infer.predict_tiled, `pixels=`): the ranking scalar at ~1.1-1.9x the cost of one
+    forward instead of ~10x (bench/bench_uncertainty.py, bench/bench_tiled.py), and σ maps at
+    the grid's resolution, enough for thumbnails.
+
+    The embedding (what `sigma_brdf_density` and `sigma_brdf_kmeanspp` rank by) is read from
+    the encoder passes σ already makes (`umat_al.evaluation.recorded_embeddings`): the mean over
+    the scan's tiles of `Generator.embed` of each, for a scan of one tile exactly its
+    `Generator.embed`.  It costs nothing measurable (the mean of the bottleneck over its
+    pixels: −2%…+2% of σ's 0.35 s per 256² scan, tiny preset, noise), where a separate
+    `embed_scan` of the 256² scan would cost 16% of σ for the tiny preset, 29% for small and
+    45% for base (docs/benchmarks.md)."""
     scan = io.read_scan(scan_path)
-    pred = predict_tiled(model, scan.rgb, tile=tile, overlap=min(overlap, tile // 4), samples=samples, seed=seed,
-                         pixels=pixels or None)
+    with recorded_embeddings(model) as seen:
+        pred = predict_tiled(model, scan.rgb, tile=tile, overlap=min(overlap, tile // 4), samples=samples,
+                             seed=seed, pixels=pixels or None)
     means = pred.sigma_means or {}
     return Uncertainty(store_value(pred.sigma_brdf), {m.name: store_value(means.get(m.name)) for m in MAPS},
-                       shrink(np.asarray(pred.sigma_brdf_map, np.float32), map_side)[0])
+                       shrink(np.asarray(pred.sigma_brdf_map, np.float32), map_side)[0],
+                       stored_embedding(np.mean(seen, axis=0) if seen else None))
+
+
+def stored_embedding(vector: np.ndarray | None) -> list[float] | None:
+    """An embedding as Score.embedding holds it: a JSON list of floats (7 significant digits,
+    float32's), or None where there is none or it is not finite (JSON has no NaN; a strategy
+    reads None as "no usable embedding" and says so)."""
+    if vector is None:
+        return None
+    vector = np.asarray(vector, dtype=np.float64).ravel()
+    return [float(f"{v:.7g}") for v in vector] if len(vector) and np.isfinite(vector).all() else None
+
+
+def untrained_embeddings(preset: str, generator: dict[str, Any], *, seed: int, scans: list[Path],
+                         side: int) -> list[np.ndarray]:
+    """`embed_scan` of each of `scans` by a freshly initialised generator of `preset` (with the
+    campaign's `generator` options) built right after torch.manual_seed(`seed`), as
+    umat_al.train builds the generator a first round trains from: round 0's embeddings for the
+    typicality cold start, which picks before any model is trained.  Image statistics were the
+    other candidate; on a 42-scan synthetic library (3 per family, 256²) neither told the
+    families apart much better than chance (a scan's nearest neighbour of its own family: 0.07 to
+    0.14 for tiny generators of 3 seeds, 0.10 to 0.12 for colour, log contrast, gradient energy
+    and 8 log-power bands of the spectrum; chance 0.05), so statistics are not clearly better,
+    and the generator's are the kind of embedding the later rounds rank by.  The global torch
+    RNG is left as it was.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = build_generator(preset, **generator).eval()
+    return [embed_scan(model, io.read_scan(path).rgb, side=side) for path in scans]
 
 
 def _pca2(x: np.ndarray) -> np.ndarray:

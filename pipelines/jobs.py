@@ -6,11 +6,10 @@
   aside (never deleted) and the model is trained again from scratch.
 - `evaluate`: test-split metrics, the pool's embedding map and the training curve; one
   transaction writes Round.metrics and moves the round to scoring.
-- `score`: σ of every unlabelled pool scan, committed `score_batch` scans at a time; scans
-  already scored for the round are skipped.
-- `pick`: the picks (the cold start's too), their thumbnails (and, where the round has a model and
-  Mitsuba is installed, their rendered previews), and one transaction with every Selection row
-  and the move to awaiting_labels.
+- `score`: σ (and the embedding) of every unlabelled pool scan, committed `score_batch` scans
+  at a time; scans already scored for the round are skipped.
+- `pick` (`pipelines.selecting`): the picks (the cold start's too), their thumbnails, and one
+  transaction with every Selection row and the move to awaiting_labels.
 
 A model that turns out missing or corrupt after training (BadCheckpoint while scoring or
 evaluating) sends the round back to training: its derived rows (scores, metrics) are dropped
@@ -25,7 +24,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -35,22 +33,19 @@ from typing import Any
 from sqlalchemy import delete, select
 
 from catalog.db import Catalog
-from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score, Selection
-from pipelines.campaigns import Pool, pool, target_count
+from catalog.models import Campaign, Checkpoint, Family, Material, Measurement, Round, Scan, Score
+from pipelines.campaigns import pool
 from pipelines.evaluation import calibrate, pool_means, test_metrics, uncertainty
 from pipelines.formatting import json_safe, trained_on
 from pipelines.lease import Lease
-from pipelines.map_columns import score_columns, score_sigmas
-from pipelines.previews import render_previews
+from pipelines.map_columns import score_columns
 from pipelines.recipe import maps_tiles, round_training, setting
-from pipelines.round_metrics import headline, store_value, train_curve, trivial_warning, untested_warning
-from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, preview_path, round_dir,
-                                 thumb_path, thumbnail)
+from pipelines.round_metrics import headline, train_curve, trivial_warning, untested_warning
+from pipelines.workspace import link_measurement, link_scan, model_dir, npy_bytes, round_dir
 from umat_al import checkpoint
 from umat_al.checkpoint import CALIBRATION, write_json_atomic
 from umat_al.data import Pair
 from umat_al.errors import BadCheckpoint, RunConflict, UmatError
-from umat_al.strategies import Candidate, Pick, get_strategy, strategy_class
 from umat_al.train import train as run_training
 
 class NothingToTrain(UmatError):
@@ -323,7 +318,8 @@ def score(step: Step, *, final: bool) -> str:
                 step.lease.fence(tx.session)
                 for scan_id, u in rows:
                     tx.session.add(Score(round_id=rnd.id, scan_id=scan_id, sigma_brdf=u.sigma_brdf,
-                                         **score_columns(u.sigma), map_sha256=tx.put_bytes(npy_bytes(u.sigma_map))))
+                                         **score_columns(u.sigma), map_sha256=tx.put_bytes(npy_bytes(u.sigma_map)),
+                                         embedding=u.embedding))
                 r = tx.session.get(Round, rnd.id)
                 r.timings = _timings(r, score_s=(r.timings or {}).get("score_s", 0.0) + time.perf_counter() - t0)
             scored += len(rows)
@@ -338,84 +334,3 @@ def score(step: Step, *, final: bool) -> str:
             r.finished_at = datetime.now(timezone.utc)
         tx.event("round.state", f"{camp.name}/{r.index}", state=state, scored=scored)
     return f"round {rnd.index}: scored {scored} scans" + (" (final budget: no selection)" if final else "")
-
-
-# --- selecting ---------------------------------------------------------------------------------
-
-def _candidates(s, rnd: Round, p: Pool) -> tuple[list[Candidate], dict[str, Score]]:
-    """Each pickable material with its highest-σ_BRDF score of this round."""
-    best: dict[str, Score] = {}
-    for sc, code in s.execute(select(Score, Material.code).join(Scan, Score.scan_id == Scan.id)
-                              .join(Material, Scan.material_id == Material.id)
-                              .where(Score.round_id == rnd.id, Material.id.in_(list(p.candidates())))):
-        if code not in best or sc.sigma_brdf > best[code].sigma_brdf:
-            best[code] = sc
-    fam = {p.code[mid]: p.family[mid] for mid in p.candidates()}
-    table = [Candidate(code, fam[code], best[code].sigma_brdf, score_sigmas(best[code])) if code in best
-             else Candidate(code, fam[code]) for code in sorted(fam)]
-    return table, best
-
-
-def _thumbnails(step: Step, camp: Campaign, rnd: Round, picks: list[Pick], maps: dict[str, str | None]) -> None:
-    """thumbs/{code}.png of every pick: its scan, and its σ_BRDF map where it was scored; and
-    previews/{code}.png where the round has a model to predict with (pipelines.previews; not the cold start)."""
-    folder = round_dir(step.cat, camp.name, rnd.index) / "data"
-    with step.cat.session() as s:
-        rows = {m.code: (m.scans[0], m.measurements[0] if m.measurements else None) for m in s.scalars(
-            select(Material).where(Material.code.in_([p.code for p in picks])))}
-    scans = {}
-    for chosen in picks:
-        sha = maps.get(chosen.code)
-        scans[chosen.code] = link_scan(step.cat, rows[chosen.code][0], chosen.code, folder)
-        thumbnail(thumb_path(step.cat, camp.name, rnd.index, chosen.code), scans[chosen.code],
-                  step.cat.store.read(sha) if sha else None, side=step.setting(camp, "thumb_side"))
-    if rnd.checkpoint_id is not None:
-        render_previews([(p.code, scans[p.code], None if rows[p.code][1] is None else
-                          link_measurement(step.cat, rows[p.code][1], p.code, folder),
-                          preview_path(step.cat, camp.name, rnd.index, p.code)) for p in picks],
-                        load_model=lambda: load_model(step, rnd), tile=step.setting(camp, "tile"),
-                        overlap=step.setting(camp, "overlap"), log=step.log, who=f"round {rnd.index}")
-
-
-def _commit_picks(step: Step, rnd: Round, picks: list[Pick], t0: float, what: str) -> str:
-    with step.cat.transaction(actor=step.actor) as tx:
-        step.lease.fence(tx.session)
-        s = tx.session
-        ids = dict(s.execute(select(Material.code, Material.id).where(Material.code.in_([p.code for p in picks]))).all())
-        for p in picks:
-            s.add(Selection(round_id=rnd.id, material_id=ids[p.code], rank=p.rank,
-                            score=store_value(p.score), reason=p.reason))
-        r = s.get(Round, rnd.id)
-        if r.metrics and "embedding" in r.metrics:
-            picked = {p.code for p in picks}
-            points = [{**pt, "picked": pt["code"] in picked} for pt in r.metrics["embedding"]["points"]]
-            r.metrics = {**r.metrics, "embedding": {**r.metrics["embedding"], "points": points}}
-        r.timings = _timings(r, select_s=time.perf_counter() - t0)
-        r.state = "awaiting_labels"
-        tx.event("round.select", f"{step.campaign}/{r.index}", strategy=r.strategy, requested=[p.code for p in picks])
-    return f"round {rnd.index}: requested {len(picks)} materials ({what})"
-
-
-def _k(p: Pool, budget: float) -> int:
-    return max(0, min(target_count(budget, p.size) - len(p.labeled), len(p.candidates())))
-
-
-def pick(step: Step, *, budget: float) -> str:
-    """Pick enough materials to reach `budget` by the round's strategy; one transaction.  The cold
-    start (round 0 with too few labels, no model) picks the same way, from unscored candidates."""
-    camp, rnd = _load(step)
-    t0 = time.perf_counter()
-    with step.cat.session() as s:
-        if s.scalar(select(Selection.id).where(Selection.round_id == rnd.id).limit(1)) is not None:
-            raise UmatError(f"round {rnd.index} already has selections but is still 'selecting'")
-        p = pool(s, camp)
-        table, best = _candidates(s, rnd, p)
-    sizes = Counter(p.family.values())
-    # The campaign's strategy takes its parameters; the cold start (round 0, so seeded by the
-    # campaign's seed alone) takes none.
-    params = step.setting(camp, "strategy_params") if strategy_class(rnd.strategy).uses_model else None
-    strategy = get_strategy(rnd.strategy, seed=camp.seed + rnd.index, params=params)
-    picks = strategy.select(table, _k(p, budget), measured=p.labeled_by_family(), family_sizes=sizes)
-    _thumbnails(step, camp, rnd, picks, {code: sc.map_sha256 for code, sc in best.items()})
-    what = f"{rnd.strategy}, to reach" if strategy.uses_model else "cold start to reach"
-    return _commit_picks(step, rnd, picks, t0, f"{what} {budget:g}%")

@@ -14,6 +14,7 @@ from typing import Any
 
 from catalog.models import Campaign
 from umat_al.errors import UmatError
+from umat_al.strategies import cold_start_name
 
 #: Settings a campaign may override (Campaign.settings), with their defaults.  A round's training
 #: budget: `epochs` passes over the materials it fits on (0: exactly `Campaign.steps` steps), at
@@ -26,11 +27,14 @@ from umat_al.errors import UmatError
 #: When to stop measuring (pipelines.stopping, where 2% is justified): the test L_BRDF improved by
 #: less than `min_improvement` over the last two rounds, or every unmeasured scan's expected
 #: L_BRDF is below `target_lbrdf` (0: either rule off); `stopping` false: never judged.
+#: `cold_start`: round 0's pick where too few pool materials are measured, "stratified" (seeded
+#: random, stratified by family) or "typiclust" (one typical scan of each of k clusters of the
+#: pool's embeddings by an untrained generator; umat_al.cold_start).
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "maps_tile": 0,
                             "maps_overlap": 0, "score_batch": 8, "thumb_side": 128, "map_side": 128, "epochs": 300,
                             "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
-                            "strategy_params": {},
+                            "strategy_params": {}, "cold_start": "stratified",
                             "train": {}}
 #: What a campaign records in its settings when it is created, unless given: the tiles its rounds
 #: predict in.  Kept with the campaign, a later change here cannot change how a running campaign's
@@ -160,6 +164,7 @@ def check_settings(settings: dict[str, Any], *, preset: str) -> None:
     if not isinstance(merged["strategy_params"], dict):
         raise UmatError(f"setting strategy_params={merged['strategy_params']!r}: the strategy's parameters, expected "
                         f"a JSON object such as {{\"penalty\": 0.5}}")
+    cold_start_name(merged["cold_start"])
     if not isinstance(merged["stopping"], bool):
         raise UmatError(f"setting stopping={merged['stopping']!r}: whether the campaign stops by its rule, "
                         f"expected true or false")

@@ -37,6 +37,7 @@ from pipelines.formatting import (dump_json, fmt, fmt_pct_change, is_number, pct
 from pipelines.round_metrics import FIRST_TEST_AT, behind_trivial, round_calibration
 from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
+from umat_al.cold_start import TypiclustColdStart
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
 from umat_al.maps import MAPS
@@ -174,7 +175,9 @@ def _summary(d: dict) -> str:
     c, r, m = d["campaign"], d["round"], d["metrics"]
     head = f"Round {r['index']} of campaign {c['name']} (strategy {c['strategy']})"
     if d["cold_start"]:
-        picked = (f"picked {len(d['picks'])} materials at random, stratified by family, to reach "
+        how = (f", the most typical scan of each of {len(d['picks'])} clusters of the pool,"
+               if r.get("strategy") == TypiclustColdStart.name else " at random, stratified by family,")
+        picked = (f"picked {len(d['picks'])} materials{how} to reach "
                   f"{fmt(d['next_budget'])}% of the pool") if d["picks"] else f"nothing picked yet (state: {r['state']})"
         return f"{head}: cold start, too few measured materials to train a model; {picked}."
     if not m:

@@ -18,8 +18,9 @@ stored in the catalog before the work of the next begins:
 
 The round of the last budget trains, evaluates and scores, and is done without selecting.
 A campaign whose pool has fewer labelled materials than its first budget starts with a cold
-start round (strategy ``cold_start``): selecting → awaiting_labels → done, no model, a seeded
-random pick stratified by family.
+start round (strategy ``cold_start``, or ``cold_start_typiclust`` where the campaign's
+`cold_start` setting is "typiclust"): selecting → awaiting_labels → done, no model, a seeded
+random pick stratified by family (or one typical scan of each of k clusters of the pool).
 
 `run` holds the campaign's lease (see pipelines.lease) and keeps stepping until it has to
 wait for labels or the campaign is finished; run again at once, it changes nothing.
@@ -37,7 +38,7 @@ from sqlalchemy import select, update
 
 from catalog.db import Catalog
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
-from pipelines import jobs, lease as leases, stopping
+from pipelines import jobs, lease as leases, selecting, stopping
 from pipelines.campaigns import (check_budgets, current_round, get_campaign, is_cold_start, is_final, is_finished,
                                  next_budget, pool, stop_of, stop_rule, target_count)
 from pipelines.formatting import json_safe
@@ -47,7 +48,7 @@ from pipelines.round_metrics import round_calibration
 from pipelines.workspace import round_dir, thumb_path
 from umat_al.calibration import expected_error
 from umat_al.errors import UmatError
-from umat_al.strategies import COLD_START
+from umat_al.strategies import cold_start_name
 
 #: A run takes a handful of steps per round; far more means a step that does not advance.
 MAX_STEPS = 100
@@ -83,7 +84,8 @@ def _first_round(cat: Catalog, step: jobs.Step) -> str:
         p = pool(s, camp)
         first = min(camp.budgets)
         cold = len(p.labeled) < target_count(first, p.size)
-        rnd = Round(campaign_id=camp.id, index=0, budget=first, strategy=COLD_START if cold else camp.strategy,
+        rnd = Round(campaign_id=camp.id, index=0, budget=first,
+                    strategy=cold_start_name(setting(camp, "cold_start")) if cold else camp.strategy,
                     state="selecting" if cold else "training", timings={})
         s.add(rnd)
         s.flush()
@@ -252,7 +254,7 @@ def _advance(cat: Catalog, step: jobs.Step, camp: Campaign, rnd: Round, result: 
     if rnd.state == "selecting":
         if setting(camp, "stopping") and not is_cold_start(rnd) and "stop" not in (rnd.metrics or {}):
             return _judge(cat, step)
-        return jobs.pick(step, budget=next_budget(camp, rnd))
+        return selecting.pick(step, budget=next_budget(camp, rnd))
     if rnd.state == "awaiting_labels":
         report = _report(cat, step, rnd, reported)
         if report:

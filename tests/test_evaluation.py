@@ -86,3 +86,43 @@ def test_a_round_reads_each_scan_once_and_embeds_every_one(model, pairs, monkeyp
     assert out["embedding"] == again
     assert again == evaluation.embedding(model, everyone, side=HOW["tile"], known=vecs)
     assert [pt["code"] for pt in out["embedding"]["points"]] == [c for c, *_ in everyone]
+
+
+def test_scoring_records_the_embedding_from_sigmas_own_encoder_pass(model, pairs):
+    """A scan of one tile gets exactly its `embed_scan`; a tiled one the mean over its tiles; both
+    without a second encoder pass."""
+    from umat_al.evaluation import recorded_embeddings
+    from umat_al.infer import predict_tiled
+
+    rgb = io.read_scan(pairs[0].scan).rgb  # 64²
+    u = evaluation.uncertainty(model, pairs[0].scan, samples=3, tile=64, overlap=16, seed=2, map_side=16, pixels=256)
+    assert u.embedding == pytest.approx(embed_scan(model, rgb, side=64).tolist(), rel=1e-5, abs=1e-7)
+    assert len(u.embedding) == model.embed_dim
+    big = np.concatenate([rgb, rgb[:, :, ::-1]], axis=2)  # 64×128: two tiles of 64
+    calls = []
+    counting = model.encoder.register_forward_pre_hook(lambda m, i: calls.append(1))
+    try:
+        with recorded_embeddings(model) as seen:
+            predict_tiled(model, big, tile=64, overlap=0, samples=3, seed=2, pixels=512)
+        assert len(seen) == len(calls) == 2  # one encoder pass per tile, none added
+        tiles = [embed_scan(model, np.ascontiguousarray(big[:, :, c:c + 64]), side=64) for c in (0, 64)]
+        assert np.allclose(np.mean(seen, axis=0), np.mean(tiles, axis=0), rtol=1e-5, atol=1e-7)
+    finally:
+        counting.remove()
+    embed_scan(model, rgb, side=64)
+    assert len(seen) == 2  # closed, it records nothing more
+    assert evaluation.stored_embedding(np.array([0.5, np.nan])) is None
+    assert evaluation.stored_embedding(np.array([0.123456789])) == [0.1234568]
+
+
+def test_round_zero_embeds_with_an_untrained_generator_of_the_campaign_seed(pairs):
+    scans = [p.scan for p in pairs[:3]]
+    state = torch.random.get_rng_state()
+    a = evaluation.untrained_embeddings("tiny", {}, seed=1, scans=scans, side=64)
+    assert torch.equal(state, torch.random.get_rng_state())  # the global RNG untouched
+    b = evaluation.untrained_embeddings("tiny", {}, seed=1, scans=scans, side=64)
+    c = evaluation.untrained_embeddings("tiny", {}, seed=2, scans=scans, side=64)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b)) and not np.allclose(a[0], c[0])
+    torch.manual_seed(1)
+    fresh = build_generator("tiny").eval()  # as umat_al.train builds round 1's, after manual_seed(seed)
+    assert np.allclose(a[0], embed_scan(fresh, io.read_scan(scans[0]).rgb, side=64))

@@ -406,8 +406,13 @@ def test_cold_start_round_says_what_it_asked_for(lab):
     assert data["summary"] == ("Round 0 of campaign fresh (strategy sigma_brdf): cold start, too few measured "
                                "materials to train a model; picked 3 materials at random, stratified by family, "
                                "to reach 25% of the pool.")
-    assert "Cold start: too few measured pool materials" in html
+    assert "Cold start: too few measured pool materials" in html and "random, stratified by family" in html
     assert html.count("<tr><td class=\"num\">") == 3  # the three picks
+    with cat.session() as s:  # the same round, had the campaign chosen the typicality cold start
+        s.get(Round, rid).strategy = "cold_start_typiclust"
+    html, data = _write(cat, rid)
+    assert "picked 3 materials, the most typical scan of each of 3 clusters of the pool, to reach 25%" \
+        in data["summary"] and "the most typical scan of each of as many clusters" in html
 
 
 # --- beside the trivial predictor; uncertainty against error ------------------------------

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select, update
+from sqlalchemy import delete, func, select, update
 from typer.testing import CliRunner
 
 from catalog.db import Catalog, init_catalog, open_catalog
@@ -47,10 +47,10 @@ def manifest_rows(library: Path) -> dict[str, dict]:
 
 
 def make_lab(tmp_path: Path, library: Path, backend=None, *, budgets=(25, 50, 100), strategy="sigma_brdf",
-             steps=10, measured_pool: tuple[str, ...] = (), **campaign) -> Catalog:
+             steps=10, measured_pool: tuple[str, ...] = (), create: bool = True, **campaign) -> Catalog:
     """A catalog (tmp_path/lab.db, or a new database of `backend`; store and runs in tmp_path)
     with the library's scans, one material of each TEST_FAMILIES in the test split (measured:
-    what every round is evaluated on), and campaign `lab`."""
+    what every round is evaluated on), and campaign `lab` (unless not `create`)."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     url = backend.new(tmp_path, "lab") if backend is not None else f"sqlite:///{tmp_path / 'lab.db'}"
     (tmp_path / "lab.url").write_text(url)
@@ -61,6 +61,8 @@ def make_lab(tmp_path: Path, library: Path, backend=None, *, budgets=(25, 50, 10
     with cat.session() as s:
         s.execute(update(Material).where(Material.code.in_(test)).values(split="test"))
     measure(cat, library, [*test, *measured_pool])
+    if not create:
+        return cat
     create_campaign(cat, "lab", strategy=strategy, budgets=budgets, preset="tiny", steps=steps, seed=1,
                     settings={**FAST, **campaign.pop("settings", {})}, **campaign)
     return cat
@@ -417,6 +419,53 @@ def test_selection_follows_the_strategy(round1, tmp_path, backend):
     assert reasons[5].endswith("6th highest of 18 unmeasured")
 
 
+def test_a_kmeanspp_campaign_with_a_typicality_cold_start_selects_through_the_cli(tmp_path, library, backend):
+    """`campaign create --strategy sigma_brdf_kmeanspp --set cold_start=typiclust`: round 0 picks one
+    typical scan per cluster of an untrained generator's embeddings, round 1 scores the pool (each
+    score with its embedding) and picks its batch by k-means++; a round whose scores have no
+    embedding (scored before they were kept) picks in σ_BRDF order and says so."""
+    cat = make_lab(tmp_path, library, backend, create=False)
+    sets = [f"{k}={json.dumps(v)}" for k, v in FAST.items() if k != "train"]
+    sets += [f"train.{k}={json.dumps(v)}" for k, v in FAST["train"].items()] + ["cold_start=typiclust"]
+    made = cli(cat, "campaign", "create", "lab", "--strategy", "sigma_brdf_kmeanspp", "--budgets", "25,50,100",
+               "--preset", "tiny", "--steps", "10", "--seed", "1", *[a for x in sets for a in ("--set", x)])
+    assert made.exit_code == 0, made.output
+    r = cli(cat, "round", "run")
+    assert r.exit_code == 0 and "waiting for 6 measurement(s)" in r.output, r.output
+    assert "embedded 24 pool scans with an untrained tiny generator (seed 1)" in r.output
+    assert round_states(cat) == [(0, "cold_start_typiclust", "awaiting_labels", 25.0)]
+    with cat.session() as s:
+        reasons = list(s.scalars(select(Selection.reason).order_by(Selection.rank)))
+    assert len(reasons) == 6 and all(x.startswith("cold start: most typical of cluster ") for x in reasons)
+    assert cli(cat, "simulate-lab", "--library", str(library)).exit_code == 0
+    r = cli(cat, "round", "run")
+    assert r.exit_code == 0, r.output
+    assert round_states(cat)[1] == (1, "sigma_brdf_kmeanspp", "awaiting_labels", 25.0)
+    with cat.session() as s:
+        r1 = s.scalar(select(Round).where(Round.index == 1))
+        assert len(r1.scores) == 18 and all(len(sc.embedding) == 32 for sc in r1.scores)  # tiny's embed_dim
+        picked = [(sel.material.code, sel.reason) for sel in sorted(r1.selections, key=lambda x: x.rank)]
+        top = max(r1.scores, key=lambda sc: (sc.sigma_brdf, -sc.scan_id)).scan.material.code
+    assert len(picked) == 6 and picked[0][0] == top
+    assert "the first of the σ_BRDF-weighted k-means++ batch" in picked[0][1]
+    assert all("by σ_BRDF-weighted k-means++ (seed 2)" in why for _, why in picked[1:])
+    worklist = cli(cat, "next", "--format", "csv")
+    rows = list(csv.DictReader(worklist.output.splitlines()))
+    assert [row["code"] for row in rows] == [code for code, _ in picked] and "k-means++" in rows[1]["reason"]
+    # The same round as if scored before embeddings were kept: σ_BRDF order, said in the log and every reason.
+    with cat.transaction(actor="test") as tx:
+        tx.session.execute(update(Score).where(Score.round_id == r1.id).values(embedding=None))
+        tx.session.execute(delete(Selection).where(Selection.round_id == r1.id))
+        tx.session.execute(update(Round).where(Round.id == r1.id).values(state="selecting"))
+    r = cli(cat, "round", "run")
+    assert r.exit_code == 0, r.output
+    assert "campaign lab round 1: 18 of 18 candidates' scores have no embedding" in " ".join(r.output.split())
+    with cat.session() as s:
+        again = [sel.reason for sel in s.scalars(select(Selection).where(Selection.round_id == r1.id)
+                                                  .order_by(Selection.rank))]
+    assert len(again) == 6 and all("sigma_brdf_kmeanspp fell back to σ_BRDF order" in why for why in again)
+
+
 def test_run_twice_does_nothing_twice(round1, tmp_path, backend):
     cat = clone(round1, tmp_path, backend)
     before = counts(cat)
@@ -499,7 +548,11 @@ def test_set_parses_settings_and_refuses_unknown_ones():
                                                ({"train": {"generator": {"widthz": [8, 16]}}}, "widthz"),
                                                ({"train": {"generator": [8, 16]}}, "expected a JSON object"),
                                                ({"strategy_params": {"penalty": 1}}, "takes no parameter 'penalty'"),
-                                               ({"strategy_params": [1]}, "expected a JSON object")])
+                                               ({"strategy_params": [1]}, "expected a JSON object"),
+                                               ({"cold_start": "kmeans"}, "cold_start='kmeans'.*'stratified', "
+                                                                          "'typiclust'"),
+                                               ({"cold_start": ["typiclust"]}, "cold_start=\\['typiclust'\\]"),
+                                               ({"strategy_params": {"beta": 1}}, "takes no parameter 'beta'")])
 def test_settings_that_cannot_work_are_refused_at_create(tmp_path, settings, message):
     cat = init_catalog(str(tmp_path / "c.db"), tmp_path / "c.store")
     with pytest.raises(UmatError, match=message):

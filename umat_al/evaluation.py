@@ -13,7 +13,8 @@ every output holds (`umat-al evaluate`'s "test", a round's Round.metrics["test"]
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +94,25 @@ def material_row(model: torch.nn.Module, code: str, family: str, scan_path, maps
     if embed_side is not None:
         row["embedding"] = embed_scan(model, scan.rgb, side=embed_side)
     return row
+
+
+@contextmanager
+def recorded_embeddings(model: torch.nn.Module) -> Iterator[list[np.ndarray]]:
+    """While open, `Generator.embed`'s vector (the bottleneck features' global average, (D,)
+    float64) of every image the generator's encoder is run on, in order: a scan's embedding
+    from the forward passes its σ makes anyway (MC Dropout runs the encoder once per tile), at no
+    extra pass.  Yields the list they fill; a model with no `encoder` fills nothing."""
+    seen: list[np.ndarray] = []
+    encoder = getattr(model, "encoder", None)
+    if not isinstance(encoder, torch.nn.Module):
+        yield seen
+        return
+    handle = encoder.register_forward_hook(
+        lambda module, inputs, output: seen.extend(output[1].detach().mean(dim=(-2, -1)).double().cpu().numpy()))
+    try:
+        yield seen
+    finally:
+        handle.remove()
 
 
 def embed_scan(model: torch.nn.Module, rgb: np.ndarray, *, side: int) -> np.ndarray:

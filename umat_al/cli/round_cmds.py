@@ -78,6 +78,8 @@ def campaign_create(
         "--set", help="Other setting KEY=VALUE: samples, tile, overlap (σ's tiles), maps_tile, maps_overlap "
                       "(the maps'), score_batch, thumb_side, map_side, "
                       "stopping=false (never stop before the last budget), "
+                      "cold_start=typiclust (round 0 picks a typical scan per cluster, not at random), "
+                      "strategy_params='{\"beta\": 1}' (the strategy's), "
                       "or train.KEY for the trainer (train.batch=4).")] = None,
     db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False,
 ) -> None:
