@@ -36,6 +36,7 @@ from pathlib import Path
 import torch
 
 from catalog.models import Campaign
+from catalog.names import safe_child
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
 from pipelines.formatting import fmt
@@ -96,6 +97,12 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
         if row.get("library", args.made) != args.made:
             raise SystemExit(f"{result}: measured on another library ({row['library']}) than {args.library} "
                              f"({args.made}); give another --out")
+        recorded = {key: row[key] for key in ("preset", "max_steps", "settings") if key in row}
+        asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings}
+        if any(json.dumps(value, sort_keys=True) != json.dumps(asked[key], sort_keys=True)
+               for key, value in recorded.items()):
+            raise SystemExit(f"{result}: trained with {json.dumps(recorded, sort_keys=True)}, not "
+                             f"{json.dumps({k: asked[k] for k in recorded}, sort_keys=True)}; give another --name")
         if "coverage" not in row and run.is_dir():
             codes = set(row.get("validation") or _held_out(run))
             _, calibration = measure(camp, checkpoint.load_generator(run), test, measured,
@@ -112,6 +119,7 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
            "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": args.code,
+           "preset": args.preset, "max_steps": args.steps, "settings": args.settings,
            **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
@@ -181,6 +189,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=12)
     ap.add_argument("--out", type=Path, default=Path("learning-curve"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--name", help="the results' folder is LIBNAME-NAME (default: LIBNAME and the settings)")
     ap.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                     help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
     args = ap.parse_args()
@@ -192,7 +201,11 @@ def main() -> None:
     if len(set(seeds)) != len(seeds):
         raise SystemExit(f"--seeds {args.seeds}: a seed repeats")
     pool, test = split(read_library(args.library))
-    out = args.out / "-".join([args.library.resolve().name, *sorted(args.options)])
+    if args.name:
+        out = args.out / f"{args.library.resolve().name}-{safe_child(args.out, args.name).name}"
+    else:
+        preset = [] if args.preset == "tiny" else [f"preset={args.preset}"]  # tiny: the folders of before
+        out = args.out / "-".join([args.library.resolve().name, *preset, *sorted(args.options)])
     out.mkdir(parents=True, exist_ok=True)
     print(f"{args.library}: pool {len(pool)}, test {len(test)}; preset {args.preset}, at most {args.steps} steps, "
           f"{args.threads} thread(s)", flush=True)

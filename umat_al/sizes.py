@@ -12,6 +12,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                           vit_depth=1, vit_heads=1, vit_dim_head=16, head_hidden=16),
         "discriminator": dict(widths=(8, 16, 32)),
     },
+    "base": {
+        "generator": dict(widths=(16, 32, 64, 128, 192), attn_heads=2, attn_dim_head=16, attn_tokens=8, vit_dim=64,
+                          vit_depth=1, vit_heads=2, vit_dim_head=32, head_hidden=16, shared_decoder=True),
+        "discriminator": dict(widths=(8, 16, 32, 64)),
+    },
     "small": {
         "generator": dict(widths=(16, 32, 64, 128, 176), attn_heads=2, attn_dim_head=16, vit_dim=128,
                           vit_depth=2, vit_heads=4, vit_dim_head=32, head_hidden=32),

@@ -1,6 +1,10 @@
 """Named sizes of the generator and discriminator.
 
 - ``tiny``: for tests (~0.12 M generator parameters; a 64² step takes well under a second on a CPU).
+- ``base``: the anchor plain U-Net's shape in the paper's architecture (five levels at 16-192
+  channels, 3.9 M generator parameters, one decoder shared by the three MLP heads, so the
+  full-resolution level stays cheap: ~1.5x a tiny step on one thread).  Measured against the
+  plain U-Net anchor in docs/learning.md ("Matching the plain U-Net").
 - ``small``: CPU experiments (~5.3 M generator parameters, five levels starting narrow at 16
   channels so the full-resolution decoders stay cheap).
 - ``paper``: the paper's model size.  Table 5 of the paper gives UMat's "Model Size (MB)" as
