@@ -71,6 +71,21 @@ def test_learning_curve_refuses_a_result_measured_on_another_library(synth_libra
     assert not (out / "50-seed0").exists()  # refused before training
 
 
+def test_learning_curve_refuses_a_named_result_trained_with_other_settings(synth_library, tmp_path):
+    library = synth_library(84, 64, 5)
+    out = tmp_path / f"{library.resolve().name}-probe"  # --name probe: the settings are not in the name
+    out.mkdir()
+    made = json.loads((library / "synth.json").read_text())["settings"]
+    (out / "50-seed0.json").write_text(json.dumps({"share": 50, "seed": 0, "library": made, "train_s": 1.0,
+                                                  "preset": "tiny", "max_steps": 2, "settings": {"epochs": 9}}))
+    done = subprocess.run([sys.executable, str(BENCH), "--library", str(library), "--out", str(tmp_path),
+                           "--name", "probe", *TINY], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    assert done.returncode != 0
+    assert f"{out / '50-seed0.json'}: trained with" in done.stderr and '"epochs": 9' in done.stderr
+    assert not (out / "50-seed0").exists()  # refused before training
+
+
 def test_the_summary_gives_a_spread_only_where_seeds_give_one():
     sys.path.insert(0, str(BENCH.parent))
     from learning_curve import summary
