@@ -66,15 +66,26 @@ def where(url: str) -> str:
     return str(path) if path is not None else shown(url)
 
 
+#: scheme://user:PASSWORD@host…: the password runs to the authority's LAST "@" (a host holds none;
+#: a raw "@" in a password is common), the authority ending at the first "/", "?" or "#".
+_USERINFO = re.compile(r"(?P<head>[A-Za-z][A-Za-z0-9+.-]*://[^:/?#@]*:)[^/?#]*(?P<tail>@[^/?#@]*(?:[/?#].*)?)\Z",
+                       re.DOTALL)
+
+
 def shown(url: str) -> str:
     """The URL as it may be printed or logged: the password hidden (`postgresql://user:***@host/db`).
 
-    Every message, table and report that names a catalog's URL goes through here; a URL that
-    SQLAlchemy cannot parse is masked by pattern (whatever sits between `user:` and `@`)."""
-    try:
-        return make_url(url).render_as_string(hide_password=True)
-    except Exception:  # ArgumentError and friends: not a URL SQLAlchemy reads, mask it anyway
-        return re.sub(r"(://[^/@:]*:).*@", r"\1***@", str(url))  # to the last "@": hides more, never less
+    Every message, table and report that names a catalog's URL goes through here.  Everything
+    between `//user:` and the last `@` of the authority is masked, so a password with a raw `@`
+    (`lab:S3cret@PW@host`) is hidden whole, while an `@` in the path or query is not taken for the
+    end of one.  A URL whose password holds a raw `/`, `?` or `#` (where SQLAlchemy, reading up to
+    the first `@`, still finds one) is masked to its last `@`: more hidden, never less.  A password
+    given as a query parameter (`?password=…`, which libpq reads too) is masked as well."""
+    text = re.sub(r"([?&][^=&#]*password=)[^&#]*", r"\1***", str(url), flags=re.IGNORECASE)
+    m = _USERINFO.match(text)
+    if m:
+        return f"{m['head']}***{m['tail']}"
+    return re.sub(r"(://[^:/?#@]*:).*@", r"\1***@", text, flags=re.DOTALL)
 
 
 def _sqlite_on_connect(dbapi_connection: Any, _record: Any) -> None:

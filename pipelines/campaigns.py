@@ -27,6 +27,7 @@ from catalog.db import Catalog
 from catalog.errors import CatalogConflict
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Selection
 from catalog.names import check_campaign_name
+from pipelines.lease import holder_name
 from pipelines.recipe import AT_CREATION, check_settings, setting
 from pipelines.stopping import describe as describe_rule
 from umat_al.errors import UmatError
@@ -257,7 +258,7 @@ def describe(session: Session, camp: Campaign) -> CampaignInfo:
                         labels=(camp.settings or {}).get("labels", "catalog"),
                         state="new" if rnd is None else rnd.state, round=None if rnd is None else rnd.index,
                         budget=None if rnd is None else rnd.budget, labeled=len(p.labeled), pool=p.size,
-                        last_metrics=last, lease_holder=camp.lease_holder, stop_rule=stop_rule(camp),
+                        last_metrics=last, lease_holder=holder_name(camp.lease_holder), stop_rule=stop_rule(camp),
                         stopped=stop_of(rnd))
 
 

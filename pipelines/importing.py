@@ -80,6 +80,7 @@ class _Item:
     path: Path
     where: str  # how the user names it in an error: the file, or "manifest.csv:7 (file)"
     family: str | None = None
+    root: Path | None = None  # the manifest's folder or the import directory: every file it leads to is inside
 
 
 # --- collecting items ------------------------------------------------------------------------
@@ -88,19 +89,20 @@ def _inside(path: Path, root: Path) -> bool:
     return path.resolve().is_relative_to(root.resolve())
 
 
-def _expand(paths: Sequence[Path], suffixes: set[str], rejected: list) -> list[Path]:
-    """Files given, and files found under directories given (symlinks must stay inside)."""
-    out: list[Path] = []
+def _expand(paths: Sequence[Path], suffixes: set[str], rejected: list) -> list[tuple[Path, Path | None]]:
+    """Files given, and files found under directories given (symlinks must stay inside), each with
+    the directory it was found in (None for a file given by name)."""
+    out: list[tuple[Path, Path | None]] = []
     for p in paths:
         if p.is_dir():
             for f in sorted(p.rglob("*")):
                 if f.is_file() and f.suffix.lower() in suffixes:
                     if _inside(f, p):
-                        out.append(f)
+                        out.append((f, p))
                     else:
                         rejected.append((str(f), f"links outside the import directory {p}"))
         else:
-            out.append(p)  # missing/bad files are reported by the reader
+            out.append((p, None))  # missing/bad files are reported by the reader
     return out
 
 
@@ -137,7 +139,7 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
             rejected.append((where, f"path {rel!r} escapes the manifest's folder {root}"))
             continue
         family = (row.get("family") or "").strip() or None
-        items.append(_Item(code, path, f"{where} ({rel})", family))
+        items.append(_Item(code, path, f"{where} ({rel})", family, root))
     return items
 
 
@@ -148,11 +150,11 @@ def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes
     (catalog.names) is rejected."""
     files = _expand([Path(p) for p in paths], suffixes, rejected)
     if manifest is None:
-        items = [_Item(_stem_code(f), f, str(f)) for f in files]
+        items = [_Item(_stem_code(f), f, str(f), root=root) for f, root in files]
     else:
         items = read_manifest(Path(manifest), column=column, rejected=rejected)
         if paths:
-            wanted = {f.resolve() for f in files}
+            wanted = {f.resolve() for f, _ in files}
             items = [it for it in items if it.path.resolve() in wanted]
         if codes is not None:  # two rows may share a file: the file alone does not say which row
             items = [it for it in items if it.code in codes]
@@ -189,7 +191,7 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
     rejected: list[tuple[str, str]] = []
     items = _collect(paths, manifest, "scan", SCAN_SUFFIXES, rejected)
     if manifest is None:
-        items = [_Item(it.code, it.path, it.where, family) for it in items]
+        items = [_Item(it.code, it.path, it.where, family, it.root) for it in items]
     if not items and not rejected:
         raise UmatError("no scan files found in " + ", ".join(map(str, paths or [manifest])))
     items = _check_duplicates(items, rejected)
@@ -330,8 +332,8 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
             continue
         mid = mats[it.code][0]
         try:
-            stack = mapio.read_maps(it.path)
-            files = mapio.map_files(it.path)
+            files = mapio.map_files(it.path, within=it.root)  # a sibling's link may lead out too: none is read then
+            stack = mapio.read_maps(it.path, within=it.root)
         except UmatError as e:
             rejected.append((it.where, str(e)))
             continue

@@ -2,9 +2,18 @@
 
 `acquire` takes the lease with one conditional UPDATE in its own transaction: it succeeds only
 if nobody holds the lease, the holder's lease has expired, or the holder is this process
-(or a process on this host that no longer exists, e.g. one killed by SIGKILL).  Otherwise it
+(or a process proven gone, e.g. one killed by SIGKILL: see below).  Otherwise it
 raises CampaignBusy at once, with the holder and the times, and the CLI exits with
 `EXIT_BUSY` (75, EX_TEMPFAIL: "try again later", which cron wrappers understand).
+
+A holder is `host:pid/BOOT/PIDNS/START`: the kernel's boot id, the inode of its PID namespace and
+its start time (clock ticks after boot), which no container or `unshare --pid` can fake.  It
+counts as gone before its lease expires only when that is proven from here: the same boot and
+the same PID namespace as this process, and no process with its pid, or one that started at
+another time (the pid was reused), or a zombie.  A PID that is merely invisible from here (another
+namespace with the same hostname) proves nothing: such a holder, one on another host, and one
+that recorded no identity (written by an older version, or without Linux's /proc) block the
+campaign until the lease expires.  Messages show the `host:pid` part (`holder_name`).
 
 While work goes on, a daemon thread renews the lease every third of its duration; a holder
 that crashed blocks others only until its lease expires.  Every transaction of work starts with
@@ -19,7 +28,9 @@ import os
 import socket
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import or_, select, update
@@ -46,9 +57,45 @@ class LeaseLost(UmatError):
     exit_code = EXIT_BUSY
 
 
+@dataclass(frozen=True)
+class Identity:
+    """A process as no PID namespace can fake: kernel boot, PID namespace, start time."""
+
+    boot: str
+    pidns: int
+    start: int
+
+    def __str__(self) -> str:
+        return f"{self.boot}/{self.pidns}/{self.start}"
+
+
+def _stat(pid: str) -> tuple[str, int]:
+    """(state, start time) from /proc/PID/stat; the command name in it may hold spaces and ')'."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return fields[0], int(fields[19])
+
+
+def process_identity() -> Identity | None:
+    """This process's Identity, or None where it cannot be read (no Linux /proc, or a /proc that
+    belongs to another PID namespace: it would describe other processes)."""
+    try:
+        if os.readlink("/proc/self") != str(os.getpid()):
+            return None
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        return Identity(boot, os.stat("/proc/self/ns/pid").st_ino, _stat("self")[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def this_holder() -> str:
-    """`host:pid` of this process."""
-    return f"{socket.gethostname()}:{os.getpid()}"
+    """`host:pid/BOOT/PIDNS/START` of this process (`host:pid` where it has no Identity)."""
+    ident = process_identity()
+    return f"{socket.gethostname()}:{os.getpid()}" + (f"/{ident}" if ident else "")
+
+
+def holder_name(holder: str | None) -> str | None:
+    """How messages name a holder: its `host:pid`, without the identity that follows it."""
+    return holder.split("/", 1)[0] if holder else holder
 
 
 def lease_seconds() -> float:
@@ -73,19 +120,24 @@ def _when(t: datetime | None) -> str:
 
 
 def _gone(holder: str | None) -> bool:
-    """True if `holder` is a process of this host that no longer exists."""
-    if not holder or ":" not in holder:
+    """True only if `holder` is provably a process of this kernel and PID namespace that no longer
+    exists (see the module's docstring); anything this process cannot prove is alive."""
+    name, _, recorded = (holder or "").partition("/")
+    host, _, pid = name.rpartition(":")
+    boot, _, rest = recorded.partition("/")
+    pidns, _, start = rest.partition("/")
+    if host != socket.gethostname() or not (pid.isdigit() and pidns.isdigit() and start.isdigit()):
         return False
-    host, _, pid = holder.rpartition(":")
-    if host != socket.gethostname() or not pid.isdigit():
+    mine = process_identity()
+    if mine is None or (mine.boot, mine.pidns) != (boot, int(pidns)):
         return False
     try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
+        state, started = _stat(pid)
+    except FileNotFoundError:  # no such process in this namespace, which is the holder's
         return True
-    except PermissionError:  # exists, owned by someone else
+    except (OSError, ValueError, IndexError):
         return False
-    return False
+    return started != int(start) or state in ("Z", "X")  # the pid was reused, or the holder is a zombie
 
 
 class Lease:
@@ -95,8 +147,8 @@ class Lease:
                  expires: datetime, *, previous: str | None = None) -> None:
         self.cat, self.campaign_id, self.name = cat, campaign_id, name
         self.holder, self.seconds, self.expires = holder, seconds, expires
-        #: The holder whose expired (or dead) lease this one took over, if any.
-        self.previous = previous
+        #: The holder whose expired (or dead) lease this one took over, if any (`holder_name`).
+        self.previous = holder_name(previous)
         self._stop = threading.Event()
         self._lost: str | None = None
         self._thread: threading.Thread | None = None
@@ -125,7 +177,7 @@ class Lease:
         done = execute(update(Campaign).where(Campaign.id == self.campaign_id, Campaign.lease_holder == self.holder)
                        .values(lease_expires_at=expires).execution_options(synchronize_session=False)).rowcount
         if done != 1:
-            self._lost = f"campaign {self.name}: this process ({self.holder}) lost its lease"
+            self._lost = f"campaign {self.name}: this process ({holder_name(self.holder)}) lost its lease"
             raise LeaseLost(self._lost + " (it expired and another process took over); stopping")
         self.expires = expires
 
@@ -177,7 +229,7 @@ def acquire(cat: Catalog, name: str, *, holder: str | None = None,
     if taken != 1:
         with cat.session() as s:
             c = s.get(Campaign, campaign_id)
-            raise CampaignBusy(f"campaign {name} busy, held by {c.lease_holder} since "
+            raise CampaignBusy(f"campaign {name} busy, held by {holder_name(c.lease_holder)} since "
                                f"{_when(c.lease_acquired_at)} (expires {_when(c.lease_expires_at)}); "
                                f"try again later")
     return Lease(cat, campaign_id, name, holder, seconds, expires,

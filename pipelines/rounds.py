@@ -195,7 +195,7 @@ def run(cat: Catalog, campaign: str | None = None, *, log: Log = lambda _: None,
         result = RunResult(campaign=name, took_over=lease.previous)
         reported: set[int] = set()
         if lease.previous:
-            with cat.transaction(actor=lease.holder) as tx:
+            with cat.transaction(actor=leases.holder_name(lease.holder)) as tx:
                 tx.event("lease.takeover", name, previous=lease.previous)
             log(f"took over the lease of {lease.previous} (expired or gone)")
         for _ in range(MAX_STEPS):
@@ -204,7 +204,7 @@ def run(cat: Catalog, campaign: str | None = None, *, log: Log = lambda _: None,
                 rnd = current_round(s, camp)
             step = jobs.Step(cat=cat, lease=lease, campaign=name, campaign_id=camp.id,
                              round_id=rnd.id if rnd else 0, index=rnd.index if rnd else 0,
-                             actor=lease.holder, log=log, progress=progress)
+                             actor=leases.holder_name(lease.holder), log=log, progress=progress)
             if rnd is None:
                 did = _first_round(cat, step)
             else:
@@ -409,7 +409,7 @@ def status(cat: Catalog, campaign: str | None = None) -> dict[str, Any]:
                 "state": rnd.state if rnd else "new", "error": rnd.error if rnd else None,
                 "campaign_done": is_finished(camp, rnd), "stopped": stop_of(rnd), "stop_rule": stop_rule(camp),
                 "labeled": len(p.labeled), "pool": p.size, "selections": counts, "waiting_for": waiting,
-                "lease": {"holder": camp.lease_holder,
+                "lease": {"holder": leases.holder_name(camp.lease_holder),
                           "since": camp.lease_acquired_at.isoformat() if camp.lease_acquired_at else None,
                           "expires": camp.lease_expires_at.isoformat() if camp.lease_expires_at else None},
                 "rounds": [brief(r) for r in rounds]}

@@ -244,11 +244,12 @@ def test_an_expired_lease_is_taken_over(catalog):
 
 def test_a_dead_local_holder_is_taken_over_at_once(catalog):
     create_campaign(catalog, "lab", preset="tiny", steps=5)
-    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    dead = f"{leases.socket.gethostname()}:{int(proc.stdout)}"
+    proc = subprocess.run([sys.executable, "-c", "from pipelines.lease import this_holder; print(this_holder())"],
+                          capture_output=True, text=True, check=True)
+    dead = proc.stdout.strip()  # what it recorded as it took a lease, and then it exited
     leases.acquire(catalog, "lab", holder=dead, seconds=3600)
     new = leases.acquire(catalog, "lab", holder="me:1", seconds=60)
-    assert new.previous == dead
+    assert new.previous == leases.holder_name(dead) == dead.split("/")[0]
     new.release()
 
 

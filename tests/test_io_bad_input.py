@@ -349,3 +349,28 @@ def test_one_line_keeps_each_kind_of_line_once_and_is_short():
     assert io._one_line(flood) == "strip 0: read error at 0 (and 3999 more like it); PNG library error"
     long = io._one_line("; ".join(f"distinct line {chr(65 + i % 26) * 5}" for i in range(100)))
     assert len(long) == io.MAX_ERROR_CHARS and long.endswith("…")
+
+
+@pytest.mark.parametrize("name", ["maps.exr", "scan.tif", "scan.png", "scan.jpg"])
+def test_a_link_to_a_text_file_is_named_not_quoted(tmp_path, name):
+    """A maps or scan file that links to /etc/passwd-like text: the message names the problem and
+    quotes none of the file's bytes (OIIO's own error says `magic 0x746F6F72 …` for EXR)."""
+    secret = tmp_path / "passwd"
+    secret.write_bytes(b"root:x:0:0:root:/root:/bin/bash\n")
+    link = tmp_path / name
+    link.symlink_to(secret)
+    with pytest.raises(UnreadableImage) as err:
+        mapio.read_maps(link) if name.endswith(".exr") else io.read_scan(link)
+    message = str(err.value)
+    assert message == f"{link}: not a readable image (not an OpenEXR, PNG, TIFF or JPEG file)"
+    data, text = secret.read_bytes(), message.lower().replace(str(tmp_path).lower(), "")
+    words = {data[i:i + n] for n in (2, 4) for i in (0, 4)}  # the fields readers quote: magic, flags, version
+    leaks = {f"{int.from_bytes(w, order):{form}}" for w in words for order in ("little", "big") for form in ("x", "d")}
+    assert not [leak for leak in leaks | {data[:8].hex(), "root"} if leak in text], text
+
+
+def test_a_damaged_image_still_says_what_its_reader_found(tmp_path):
+    path = tmp_path / "cut.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(8))
+    with pytest.raises(UnreadableImage, match=r"cut.png: not a readable image \(a damaged PNG file: "):
+        io.read_scan(path)

@@ -210,6 +210,27 @@ def test_shown_hides_the_password():
     assert "SECRET" not in shown("not a scheme://lab:SECRET@db/umat")  # unparsable: masked by pattern
 
 
+@pytest.mark.parametrize("url, expected", [
+    # a raw "@" in the password (issue 23): everything up to the authority's last "@" is hidden
+    ("postgresql://lab:S3cret@PW@host/db", "postgresql://lab:***@host/db"),
+    ("postgresql+psycopg://lab:a@b:c@@db.example:5432/umat", "postgresql+psycopg://lab:***@db.example:5432/umat"),
+    # no password, or a user alone: nothing to hide
+    ("postgresql://db.example:5432/umat", "postgresql://db.example:5432/umat"),
+    ("postgresql://lab@db.example/umat", "postgresql://lab@db.example/umat"),
+    # an "@" in the path or the query is not the end of the password
+    ("postgresql://lab:pw@host/d@b", "postgresql://lab:***@host/d@b"),
+    ("postgresql://lab:pw@host/db?sslcert=/keys/lab@host.crt", "postgresql://lab:***@host/db?sslcert=/keys/lab@host.crt"),
+    ("postgresql://lab@host/db?application_name=cron@lab", "postgresql://lab@host/db?application_name=cron@lab"),
+    # a raw "/" in the password (SQLAlchemy still reads one): hidden, to the last "@"
+    ("postgresql://lab:a/b@host/db", "postgresql://lab:***@host/db"),
+    # a password in the query, which libpq reads too
+    ("postgresql://lab@host/db?sslmode=require&password=S3cret", "postgresql://lab@host/db?sslmode=require&password=***"),
+])
+def test_shown_hides_the_whole_password(url, expected):
+    assert shown(url) == expected
+    assert not any(part in shown(url) for part in ("S3cret", "PW@", "a@b", "c@@", "a/b"))
+
+
 def _with_url(real, url: str):
     """`real` (init_catalog or open_catalog), returning a catalog that says its URL is `url`."""
     def fake(*args, **kwargs):

@@ -19,6 +19,8 @@ import pytest
 from sqlalchemy import func, select
 
 from catalog.models import Campaign, Checkpoint, Event, Round, Score, Selection
+from pipelines.lease import holder_name
+from test_checkpoint_files import payload_bytes, swap_state
 from test_rounds import cli, clone, counts, make_lab, round_folder, umat_al
 
 pytestmark = [pytest.mark.both_backends, pytest.mark.slow]
@@ -85,7 +87,7 @@ def test_sigkill_during_training_resumes_from_the_last_checkpoint(lab):
     with lab.session() as s:
         assert s.scalar(select(Round.state).where(Round.index == 1)) == "training"
         assert s.scalar(select(func.count()).select_from(Checkpoint)) == 0
-        assert s.scalar(select(Campaign.lease_holder)).endswith(f":{proc.pid}")  # the dead holder's lease
+        assert holder_name(s.scalar(select(Campaign.lease_holder))).endswith(f":{proc.pid}")  # the dead holder's
     r = cli(lab, "round", "run")
     assert r.exit_code == 0, r.output
     assert "resuming training from step 5 of 10" in r.output
@@ -133,6 +135,24 @@ def test_a_corrupt_checkpoint_is_moved_aside_and_the_model_retrained(lab):
     finished_round1(lab)
     moved = list(round_folder(lab, 1).glob("model.bad-*"))
     assert len(moved) == 1 and (moved[0] / "checkpoints").is_dir()  # kept, not deleted
+
+
+@pytest.mark.sqlite_only  # the fault and its repair are in the run folder, not the catalog
+def test_a_pickle_in_place_of_the_training_state_never_runs_and_the_model_is_retrained(lab, tmp_path):
+    checkpoints = round_folder(lab, 1) / "model/checkpoints"
+    proc = umat_al(lab, "round", "run", env={"UMAT_AL_PAUSE": "train:120"})
+    wait_for("the first checkpoint", (checkpoints / "LATEST").is_file, proc)
+    kill(proc)
+    marker = tmp_path / "PAYLOAD-RAN"
+    latest = checkpoints / (checkpoints / "LATEST").read_text().strip()
+    swapped = swap_state(latest, "state.pt", payload_bytes(marker))  # the payload, its hash in meta.json
+    r = cli(lab, "round", "run")
+    assert not marker.exists(), "the pickle's payload ran"
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())
+    assert swapped.name in out and "old pickle format, which is not read" in out
+    assert "training again from scratch" in out
+    finished_round1(lab)
 
 
 @pytest.mark.sqlite_only  # the fault and its repair are in the run folder, not the catalog

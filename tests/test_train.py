@@ -194,7 +194,7 @@ def test_a_failed_save_leaves_the_previous_checkpoint(tmp_path, pairs, monkeypat
     def broken(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(checkpoint.torch, "save", broken)
+    monkeypatch.setattr(checkpoint.train_state, "write", broken)
     with pytest.raises(OSError, match="disk full"):
         train(pairs, run, TrainConfig(steps=8, adversarial=False, **FAST), resume=True, progress=False)
     root = run / checkpoint.CHECKPOINTS

@@ -4,17 +4,23 @@ Layout of a run directory::
 
     RUN/checkpoints/step-000500/generator.safetensors      G weights
                                discriminator.safetensors  D weights (absent for L1-only runs)
-                               state.pt                   optimisers, RNG states (torch.save)
+                               state.safetensors          optimisers, RNG states, counters (train_state)
                                meta.json                  step, model configs, sha256 of the files above
     RUN/checkpoints/LATEST                                name of the newest complete step dir
     RUN/checkpoints/best-000300/generator.safetensors     the model selected on validation (if any)
-                               state.pt, meta.json        (no discriminator, an empty state)
+                               state.safetensors, meta.json  (no discriminator, an empty state)
     RUN/checkpoints/BEST                                  name of the best-* dir
 
 A checkpoint is assembled in a hidden temp directory and renamed into place, then LATEST is
 replaced the same way (`umat_al.io.atomic_dir`, `atomic_bytes`, fsync'ed), so a kill at any
 moment leaves either the previous checkpoint or the new one, never half of one; files and folders
 get the umask's permissions like the rest of a run.  Loading verifies the sha256 of each file.
+
+No file of a checkpoint is unpickled: weights and the training state are safetensors (the state's
+non-tensor part is JSON in its metadata, `umat_al.train_state`), since the sha256 in meta.json
+guards against damage, not against whoever can write the run's folder.  A checkpoint written by an
+older version holds its state in `state.pt`, a pickle: it is refused unread (BadCheckpoint), and
+the run trains again (a round does so by itself); its weights still load.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from umat_al import io
+from umat_al import io, train_state
 from umat_al.errors import BadCheckpoint
 from umat_al.model import Generator
 
@@ -39,7 +45,9 @@ LATEST = "LATEST"
 BEST = "BEST"
 GENERATOR_FILE = "generator.safetensors"
 DISCRIMINATOR_FILE = "discriminator.safetensors"
-STATE_FILE = "state.pt"
+STATE_FILE = "state.safetensors"
+#: Where older versions kept the training state: a pickle (torch.save), never read.
+LEGACY_STATE_FILE = "state.pt"
 META_FILE = "meta.json"
 #: A run directory's record of the codes it trained on and held out (written by umat_al.train).
 HELDOUT = "heldout.json"
@@ -97,7 +105,7 @@ def save(run_dir: str | Path, *, step: int, generator: torch.nn.Module,
         for fname, module in files.items():  # through io.atomic for its mode: safetensors makes 0600 files
             tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
             io.atomic(tmp / fname, partial(save_file, tensors))
-        io.atomic(tmp / STATE_FILE, partial(torch.save, state))
+        io.atomic(tmp / STATE_FILE, partial(train_state.write, state=state))
         digests = {f: sha256_file(tmp / f) for f in [*files, STATE_FILE]}
         full_meta = {**meta, "step": step, "sha256": digests}
         io.atomic_bytes(tmp / META_FILE, _json(full_meta))
@@ -207,12 +215,17 @@ def load_weights(module: torch.nn.Module, ckpt: Checkpoint, fname: str) -> torch
 
 
 def load_state(ckpt: Checkpoint) -> dict[str, Any]:
-    """Optimiser and RNG states saved with the checkpoint."""
+    """Optimiser and RNG states saved with the checkpoint (read without unpickling anything)."""
+    legacy = ckpt.path / LEGACY_STATE_FILE
+    if not (ckpt.path / STATE_FILE).exists() and (legacy.exists() or LEGACY_STATE_FILE in ckpt.meta.get("sha256", {})):
+        raise BadCheckpoint(f"{legacy}: a training state in the old pickle format, which is not read (unpickling "
+                            f"can run code); train the run again from scratch in a new folder (a round "
+                            f"retrains by itself)")
     path = _verified(ckpt, STATE_FILE)
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch.load raises many types on a damaged pickle
-        raise BadCheckpoint(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+        return train_state.read(path)
+    except train_state.StateFileError as e:
+        raise BadCheckpoint(f"{path}: unreadable training state ({e})") from None
 
 
 def build_generator_from(ckpt: Checkpoint) -> torch.nn.Module:

@@ -216,6 +216,27 @@ def _check_file(path: Path) -> None:
         raise UnreadableImage(f"{path}: file is empty (0 bytes)")
 
 
+#: The first bytes of each format read here (TIFF: either byte order, BigTIFF too).
+_SIGNATURES = {"OpenEXR": (b"\x76\x2f\x31\x01",), "PNG": (b"\x89PNG\r\n\x1a\n",), "JPEG": (b"\xff\xd8\xff",),
+               "TIFF": (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")}
+
+
+def _why_unreadable(path: Path, error: str) -> str:
+    """Why OIIO could not open `path`, without quoting the file: its readers put a file's first
+    bytes in their errors (`magic 0x746F6F72…`), which for a link to /etc/passwd is its content.
+    A file that starts like none of the formats is named as such; OIIO's own words are kept only
+    for one that does (a damaged image, whose bytes are an image's)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    fmt = next((name for name, sigs in _SIGNATURES.items() if head.startswith(sigs)), None)
+    if fmt is None:
+        return "not an OpenEXR, PNG, TIFF or JPEG file"
+    return f"a damaged {fmt} file: {_one_line(error) or 'unknown error'}"
+
+
 @contextmanager
 def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
     """Open `path` with OIIO, refusing it from the header alone if it has more than `limit` pixels
@@ -225,7 +246,7 @@ def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
     config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not multiplied by alpha
     inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
-        raise UnreadableImage(f"{path}: not a readable image ({_one_line(oiio.geterror()) or 'unknown format'})")
+        raise UnreadableImage(f"{path}: not a readable image ({_why_unreadable(path, oiio.geterror())})")
     try:
         spec = inp.spec()
         if spec.width * spec.height > limit:

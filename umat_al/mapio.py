@@ -37,22 +37,31 @@ def _map_paths(path: Path) -> list[Path]:
     return [path.with_name(f"{stem}_{tag}{path.suffix}") for tag in MAP_TAGS]
 
 
-def map_files(path: str | os.PathLike) -> list[Path]:
-    """The file(s) holding the stack at `path`: the EXR itself, or the three per-map siblings."""
+def map_files(path: str | os.PathLike, *, within: str | os.PathLike | None = None) -> list[Path]:
+    """The file(s) holding the stack at `path`: the EXR itself, or the three per-map siblings.
+
+    With `within` (a folder), each of them must lie inside it once links are followed, or BadMaps
+    names the one that leads outside: a sibling's link is as much a way out as the named file's."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".exr":
-        return [path]
-    if suffix not in _MAP_SUFFIXES:
+        found = [path]
+    elif suffix not in _MAP_SUFFIXES:
         raise BadMaps(f"{path}: map stacks are .exr files or per-map .png/.tif/.tiff files, not {path.suffix!r}")
-    found = []
-    for want in _map_paths(path):
-        tries = [want] + [want.with_suffix(s) for s in _MAP_SUFFIXES if s != want.suffix.lower()]
-        hit = next((p for p in tries if p.is_file()), None)
-        if hit is None:
-            raise BadMaps(f"{path}: missing {want.name} beside it (looked for "
-                          f"{', '.join(p.name for p in tries)} in {path.parent})")
-        found.append(hit)
+    else:
+        found = []
+        for want in _map_paths(path):
+            tries = [want] + [want.with_suffix(s) for s in _MAP_SUFFIXES if s != want.suffix.lower()]
+            hit = next((p for p in tries if p.is_file()), None)
+            if hit is None:
+                raise BadMaps(f"{path}: missing {want.name} beside it (looked for "
+                              f"{', '.join(p.name for p in tries)} in {path.parent})")
+            found.append(hit)
+    if within is not None:
+        root = Path(within).resolve()
+        for f in found:
+            if not f.resolve().is_relative_to(root):
+                raise BadMaps(f"{f}: links outside the folder {within}, where its maps must stay")
     return found
 
 
@@ -87,13 +96,15 @@ def _read_maps_exr(path: Path, limit: int) -> MapStack:
     return MapStack.from_array(np.stack([px[..., names.index(c)] for c in CHANNELS]))
 
 
-def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None) -> MapStack:
-    """Read, validate and normalise a map stack (EXR, or any one of its per-map files)."""
+def read_maps(path: str | os.PathLike, *, max_pixels: int | None = None,
+              within: str | os.PathLike | None = None) -> MapStack:
+    """Read, validate and normalise a map stack (EXR, or any one of its per-map files); with
+    `within`, none of its files is read unless all lie inside that folder (`map_files`)."""
     path = Path(path)
     limit = pixel_limit(max_pixels)
+    files = map_files(path, within=within)
     if path.suffix.lower() == ".exr":
         return _read_maps_exr(path, limit).validate(str(path)).normalised()
-    files = map_files(path)
     arrays = [_read_map_file(f, m.channels, limit) for f, m in zip(files, MAPS)]
     for f, arr in zip(files[1:], arrays[1:]):
         if arr.shape[1:] != arrays[0].shape[1:]:
