@@ -70,6 +70,26 @@ def subset(pool, share: float, seed: int):
     return [p for p in pool if p.code in chosen]
 
 
+def anchor_subset(pool, share: float, seed: int):
+    """The `share` (%) of the pool that `shared/anchors/plain_unet.py --n-train N --seed S` trains
+    on (N = the same count as `subset`): its families' members shuffled by random.Random(seed) in
+    the pool's order, then taken one per family in family order, round after round.  With it a
+    round recipe and the anchor are compared on the very same materials, seed by seed."""
+    import random
+
+    k = min(len(pool), math.ceil(share * len(pool) / 100 - 1e-9))
+    rng, by_family = random.Random(seed), defaultdict(list)
+    for p in pool:
+        by_family[p.family].append(p)
+    for members in by_family.values():
+        rng.shuffle(members)
+    chosen, i = [], 0
+    while len(chosen) < k:
+        chosen += [by_family[f][i] for f in sorted(by_family) if i < len(by_family[f])][:k - len(chosen)]
+        i += 1
+    return chosen
+
+
 def measure(camp: Campaign, model, test, measured, val, seed: int) -> tuple[dict, dict]:
     """(test summary, calibration row) of a trained model: test_metrics on the test split beside
     the trivial predictor of the measured set, and σ_BRDF's calibration fitted on the validation
@@ -91,14 +111,14 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
     result, run = out / f"{share:g}-seed{seed}.json", out / f"{share:g}-seed{seed}"
     camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
                     settings={"samples": args.samples, **AT_CREATION, **args.settings})
-    measured = subset(pool, share, seed)
+    measured = (anchor_subset if args.subset == "anchor" else subset)(pool, share, seed)
     if result.is_file():
         row = json.loads(result.read_text())
         if row.get("library", args.made) != args.made:
             raise SystemExit(f"{result}: measured on another library ({row['library']}) than {args.library} "
                              f"({args.made}); give another --out")
-        recorded = {key: row[key] for key in ("preset", "max_steps", "settings") if key in row}
-        asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings}
+        recorded = {key: row[key] for key in ("preset", "max_steps", "settings", "subset") if key in row}
+        asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset}
         if any(json.dumps(value, sort_keys=True) != json.dumps(asked[key], sort_keys=True)
                for key, value in recorded.items()):
             raise SystemExit(f"{result}: trained with {json.dumps(recorded, sort_keys=True)}, not "
@@ -119,7 +139,7 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
            "validation": [p.code for p in val],
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": args.code,
-           "preset": args.preset, "max_steps": args.steps, "settings": args.settings,
+           "preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset,
            **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
@@ -189,6 +209,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=12)
     ap.add_argument("--out", type=Path, default=Path("learning-curve"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--subset", choices=("stratified", "anchor"), default="stratified",
+                    help="the cold start's stratified pick (default) or the plain U-Net anchor's own subset")
     ap.add_argument("--name", help="the results' folder is LIBNAME-NAME (default: LIBNAME and the settings)")
     ap.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                     help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
