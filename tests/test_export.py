@@ -64,7 +64,7 @@ def test_specular_goes_to_f0_and_ior_and_back(s):
 
 def test_unknown_formats_are_named_with_the_choices():
     assert export.parse_formats("gltf, MaterialX,gltf") == ("gltf", "materialx")
-    with pytest.raises(export.UnknownFormat, match=r"unknown format 'usd'.*materialx, gltf, maps"):
+    with pytest.raises(export.UnknownFormat, match=r"unknown format 'usd'.*materialx, gltf, glb, maps"):
         export.parse_formats("usd,gltf")
 
 
@@ -94,6 +94,7 @@ def _png_chunks(path: Path) -> set[bytes]:
     ("normal", "OpenGL +Y", False),
     ("roughness", "alpha = r^2", False),
     ("specular", "F0 = 0.08 * s", False),
+    ("gltf_specularcolor", "sRGB-encoded", True),
 ])
 def test_each_texture_states_its_convention(written, texture, words, colour):
     path = written[0] / export.texture_name(CODE, texture)
@@ -101,6 +102,8 @@ def test_each_texture_states_its_convention(written, texture, words, colour):
     spec = inp.spec()
     inp.close()
     assert str(spec.format) == "uint16" and spec.nchannels == (3 if texture in ("basecolor", "normal") else 1)
+    if texture == "normal":
+        assert spec.get_string_attribute("umat-al:normal-convention") == "opengl"
     assert words in spec.get_string_attribute("ImageDescription")
     assert spec.get_string_attribute("umat-al:map") == texture and spec.get_string_attribute("umat-al:code") == CODE
     assert spec.get_float_attribute("XResolution") == 1000.0
@@ -167,7 +170,8 @@ def test_gltf_is_a_metallic_roughness_material_with_ior_and_specular(written, sw
     assert image_of(pbr["metallicRoughnessTexture"]) == export.texture_name(CODE, "roughness")  # G = roughness
     assert image_of(material["normalTexture"]) == export.texture_name(CODE, "normal")
     ext = material["extensions"]
-    assert image_of(ext["KHR_materials_specular"]["specularColorTexture"]) == export.texture_name(CODE, "specular")
+    assert image_of(ext["KHR_materials_specular"]["specularColorTexture"]) == export.texture_name(
+        CODE, "gltf_specularcolor")  # sRGB-encoded, not the linear CODE_specular.png
     ior = ext["KHR_materials_ior"]["ior"]
     assert ((ior - 1) / (ior + 1)) ** 2 == pytest.approx(0.08)  # × specularColor = s: F0 = 0.08 s
     assert all((folder / img["uri"]).is_file() for img in doc["images"])
@@ -183,7 +187,165 @@ def test_material_json_says_where_the_maps_came_from(written):
     on_disk = json.loads((folder / export.MATERIAL_JSON).read_text())
     assert on_disk == record and record["source"] == {"kind": "measured", "instrument": "test"}
     assert sorted(record["files"]) == sorted(p.name for p in folder.iterdir() if p.name != export.MATERIAL_JSON)
-    assert record["size_mm"] == [1.626, 1.626] and set(record["validated"]) == {f"{CODE}.mtlx", f"{CODE}.gltf"}
+    assert record["size_mm"] == [1.626, 1.626]
+    assert set(record["validated"]) == {f"{CODE}.mtlx", f"{CODE}.gltf", f"{CODE}.glb"}
+    assert record["encoding"] == {"bits": 16, "normal_convention": "opengl"}
+    assert "OpenGL +Y" in record["conventions"]["normal"] and "sRGB" in record["conventions"]["gltf_specularcolor"]
+
+
+# --- glTF's sRGB specular colour, DirectX normals, 8-bit textures, .glb ---------------------------
+
+@pytest.fixture(scope="module")
+def dx8(tmp_path_factory, swatch) -> tuple[Path, dict]:
+    """The swatch exported in every format with 8-bit textures and DirectX normals."""
+    folder = tmp_path_factory.mktemp("dx8") / CODE
+    return folder, export.write_swatch(folder, swatch, export.FORMATS, export.Encoding(bits=8, normals="directx"))
+
+
+def _codes(path: Path) -> tuple[np.ndarray, int]:
+    """(H,W,C) integer codes of a PNG as stored, and its bits per channel."""
+    inp = oiio.ImageInput.open(str(path))
+    fmt = str(inp.spec().format)
+    px = inp.read_image(fmt)
+    inp.close()
+    return px, {"uint8": 8, "uint16": 16}[fmt]
+
+
+def _srgb_decode(v: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1's decoding, which KHR_materials_specular prescribes for specularColorTexture."""
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+def _glb(path: Path) -> tuple[dict, bytes]:
+    """(JSON, BIN) of a .glb, parsed by the glTF 2.0 binary layout (header, then two chunks)."""
+    data = path.read_bytes()
+    magic, version, length = struct.unpack("<III", data[:12])
+    assert (magic, version, length) == (0x46546C67, 2, len(data))
+    n_json, kind = struct.unpack("<II", data[12:20])
+    assert kind == 0x4E4F534A and n_json % 4 == 0
+    n_bin, kind = struct.unpack("<II", data[20 + n_json:28 + n_json])
+    assert kind == 0x004E4942 and n_bin % 4 == 0 and 28 + n_json + n_bin == len(data)
+    return json.loads(data[20:20 + n_json]), data[28 + n_json:]
+
+
+def _image_codes(folder: Path, kind: str, doc: dict, blob: bytes, index: int, tmp: Path) -> tuple[np.ndarray, int]:
+    image = doc["images"][doc["textures"][index]["source"]]
+    if kind == "gltf":
+        return _codes(folder / image["uri"])
+    view = doc["bufferViews"][image["bufferView"]]
+    path = tmp / f"embedded-{index}.png"
+    path.write_bytes(blob[view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+    return _codes(path)
+
+
+@pytest.mark.parametrize("kind", ["gltf", "glb"])
+@pytest.mark.parametrize("which", ["written", "dx8"])
+def test_gltf_specular_colour_decoded_as_its_spec_says_gives_our_f0(request, swatch, tmp_path, which, kind):
+    """KHR_materials_specular: dielectric_f0 = min(F0(ior) · specularColorFactor · specularColorTexture.rgb,
+    1) · specularFactor · specularTexture.a, the texture's RGB sRGB-encoded; it must be our 0.08 s."""
+    folder, _ = request.getfixturevalue(which)
+    doc, blob = (json.loads((folder / f"{CODE}.gltf").read_text()), b"") if kind == "gltf" else \
+        _glb(folder / f"{CODE}.glb")
+    ext = doc["materials"][0]["extensions"]
+    spec = ext["KHR_materials_specular"]
+    assert "specularTexture" not in spec  # its (linear) alpha would scale F90 too: ours is 1
+    codes, bits = _image_codes(folder, kind, doc, blob, spec["specularColorTexture"]["index"], tmp_path)
+    rgb = _srgb_decode(codes.astype(np.float64) / ((1 << bits) - 1))  # a grey PNG reads as r = g = b
+    ior = ext["KHR_materials_ior"]["ior"]
+    f0 = (np.minimum(((ior - 1) / (ior + 1)) ** 2 * np.asarray(spec.get("specularColorFactor", [1, 1, 1]))
+                     * rgb, 1.0) * spec.get("specularFactor", 1.0))
+    ours = 0.08 * swatch.maps.specular[0].astype(np.float64)[..., None]
+    # half a code step, times the steepest slope of the sRGB decoding on [0, 1] (2.4 / 1.055)
+    tolerance = 0.08 * (2.4 / 1.055) * 0.5 / ((1 << bits) - 1) + 1e-7
+    assert np.abs(f0 - ours).max() <= tolerance
+    assert f0.mean() == pytest.approx(ours.mean(), rel=1e-3 if bits == 16 else 1e-2)
+
+
+def test_directx_normals_are_the_opengl_ones_with_green_negated(written, swatch, tmp_path):
+    export.write_textures(tmp_path, swatch, export.Encoding(normals="directx"))
+    gl, bits = _codes(written[0] / export.texture_name(CODE, "normal"))
+    dx, _ = _codes(tmp_path / export.texture_name(CODE, "normal"))
+    assert np.array_equal(dx[..., [0, 2]], gl[..., [0, 2]])  # red and blue unchanged
+    top = (1 << bits) - 1
+    n_y = {k: 2 * v[..., 1].astype(np.float64) / top - 1 for k, v in (("gl", gl), ("dx", dx))}
+    assert np.abs(n_y["dx"] + n_y["gl"]).max() <= 2 / top + 1e-12  # each within half a step of ±n_y
+    assert (gl[..., 1].astype(np.int64) + dx[..., 1] == top).mean() > 0.99  # codes g and top − g
+    assert np.abs(n_y["gl"]).max() > 0.1  # the swatch has relief to flip
+    inp = oiio.ImageInput.open(str(tmp_path / export.texture_name(CODE, "normal")))
+    assert inp.spec().get_string_attribute("umat-al:normal-convention") == "directx"
+    assert "DirectX -Y" in inp.spec().get_string_attribute("ImageDescription")
+    inp.close()
+    _, maps = export.read_swatch(tmp_path, CODE)  # flipped back by what the texture says
+    assert np.abs(maps.normals - swatch.maps.normalised().normals).max() <= 2 / 65535
+
+
+def test_directx_exports_keep_every_document_right(dx8, written):
+    folder, record = dx8
+    assert record["encoding"] == {"bits": 8, "normal_convention": "directx"}
+    assert "DirectX -Y" in record["conventions"]["normal"]
+    doc = json.loads((folder / f"{CODE}.gltf").read_text())
+    normal = doc["images"][doc["textures"][doc["materials"][0]["normalTexture"]["index"]]["source"]]["uri"]
+    assert normal == export.texture_name(CODE, "gltf_normal")  # glTF's normals are +Y up by its spec
+    gl, _ = _codes(folder / normal)
+    dx, _ = _codes(folder / export.texture_name(CODE, "normal"))
+    assert np.array_equal(gl[..., [0, 2]], dx[..., [0, 2]]) and np.abs(gl[..., 1] + dx[..., 1] - 255.0).max() <= 1
+    graph = {n.get("name"): n for n in ET.parse(folder / f"{CODE}.mtlx").getroot().find("nodegraph")}
+    chain, name = [], graph["normal"].find("input").get("nodename")
+    while graph[name].tag != "image":
+        chain.append(graph[name])
+        name = graph[name].find("input").get("nodename")
+    g = 0.3  # the encoded green the graph reads; normalmap must get the OpenGL encoding, 1 - g
+    for node in reversed(chain):
+        other = [i for i in node.findall("input") if i.get("value")][0].get("value").split(",")
+        g = g * float(other[1]) if node.tag == "multiply" else g + float(other[1])
+    assert g == pytest.approx(0.7)
+    assert not [n for n in ET.parse(written[0] / f"{CODE}.mtlx").getroot().find("nodegraph")
+                if n.get("name") == "normal_flip_y"]  # OpenGL: no flip
+    if export.check_mtlx(folder / f"{CODE}.mtlx") is not None:
+        assert record["validated"][f"{CODE}.mtlx"].startswith("loaded back by MaterialX")
+
+
+def test_eight_bit_textures_round_trip_within_8_bit_quantisation(dx8, swatch):
+    folder, _ = dx8
+    for texture in ("basecolor", "normal", "roughness", "specular", "gltf_specularcolor", "gltf_normal"):
+        assert _codes(folder / export.texture_name(CODE, texture))[1] == 8
+    base, maps = export.read_swatch(folder, CODE)
+    step, truth = 1 / 255, swatch.maps.normalised()
+    assert np.abs(maps.roughness - truth.roughness).max() <= step / 2 + 1e-6
+    assert np.abs(maps.specular - truth.specular).max() <= step / 2 + 1e-6
+    assert np.abs(maps.normals - truth.normals).max() <= 2 * step
+    assert np.abs(base - swatch.base_color).max() <= (2.4 / 1.055) * step / 2 + 1e-6
+
+
+def test_glb_holds_the_gltf_asset_with_its_textures_inside(written):
+    folder, record = written
+    doc, blob = _glb(folder / f"{CODE}.glb")
+    loose = json.loads((folder / f"{CODE}.gltf").read_text())
+    assert doc["materials"] == loose["materials"] and doc["accessors"] == loose["accessors"]
+    assert doc["buffers"] == [{"byteLength": len(blob)}]
+    for image, twin in zip(doc["images"], loose["images"]):
+        view = doc["bufferViews"][image["bufferView"]]
+        assert "uri" not in image and view["byteOffset"] % 4 == 0
+        assert blob[view["byteOffset"]:view["byteOffset"] + view["byteLength"]] == (folder / twin["uri"]).read_bytes()
+    assert f"{CODE}.glb" in record["files"]
+
+
+def test_pygltflib_loads_the_glb_back(written, tmp_path):
+    pygltflib = pytest.importorskip("pygltflib")
+    folder, record = written
+    assert export.check_gltf(folder / f"{CODE}.glb").startswith("pygltflib")
+    assert record["validated"][f"{CODE}.glb"].startswith("loaded back by pygltflib")
+    gltf = pygltflib.GLTF2().load(str(folder / f"{CODE}.glb"))
+    assert gltf.materials[0].extensions["KHR_materials_ior"]["ior"] == pytest.approx(export.GLTF_IOR)
+    assert all(img.bufferView is not None and img.uri is None for img in gltf.images)
+    broken = tmp_path / "broken.glb"
+    data = bytearray((folder / f"{CODE}.glb").read_bytes())
+    view = gltf.bufferViews[gltf.images[0].bufferView]
+    at = len(data) - len(gltf.binary_blob()) + view.byteOffset
+    data[at:at + 8] = b"notapng!"
+    broken.write_bytes(bytes(data))
+    with pytest.raises(export.BadExport, match="not PNGs inside it"):
+        export.check_gltf(broken)
 
 
 # --- by their own libraries (the `export` extra) --------------------------------------------------
@@ -207,7 +369,8 @@ def test_pygltflib_loads_the_material_back(written):
     material = gltf.materials[0]
     assert material.pbrMetallicRoughness.metallicFactor == 0
     assert material.extensions["KHR_materials_ior"]["ior"] == pytest.approx(export.GLTF_IOR)
-    assert [img.uri for img in gltf.images] == [export.texture_name(CODE, t) for t in export.TEXTURES]
+    assert [img.uri for img in gltf.images] == [export.texture_name(CODE, t) for t in
+                                                ("basecolor", "normal", "roughness", "gltf_specularcolor")]
 
 
 # --- the Mitsuba preview (the `render` extra) ---------------------------------------------------------
@@ -397,6 +560,65 @@ def test_export_with_a_preview_shows_predicted_beside_measured(lab, tmp_path):
     inp.close()
 
 
+def test_an_unreal_export_is_directx_8_bit_glb(lab, tmp_path):
+    code = lab["measured"][0]
+    r = cli(lab, code, "--out", str(tmp_path / "u"), "--format", "glb", "--normal-convention", "DirectX", "--bits", "8")
+    assert r.exit_code == 0, r.output
+    assert "8-bit textures, directx normals" in r.output
+    folder = tmp_path / "u" / code
+    record = json.loads((folder / export.MATERIAL_JSON).read_text())
+    assert record["encoding"] == {"bits": 8, "normal_convention": "directx"}
+    assert json.loads((tmp_path / "u" / "export.json").read_text())["encoding"] == record["encoding"]
+    assert {f"{code}.glb", export.texture_name(code, "gltf_normal")} <= set(record["files"])
+    assert not (folder / f"{code}.gltf").exists() and not (folder / f"{code}.mtlx").exists()
+    assert _codes(folder / export.texture_name(code, "normal"))[1] == 8
+    assert cli(lab, code, "--out", str(tmp_path / "gl"), "--format", "gltf").exit_code == 0
+    (_, maps), (_, truth) = (export.read_swatch(tmp_path / out / code, code) for out in ("u", "gl"))
+    assert np.abs(maps.normals - truth.normals).max() <= 2 / 255  # flipped back by its metadata: the same
+
+
+def test_predicted_maps_carry_their_sigma_and_expected_l_brdf(lab, tmp_path):
+    import shutil
+
+    from umat_al.calibration import Calibration
+    from umat_al.checkpoint import CALIBRATION
+
+    code = lab["codes"][3]  # unmeasured
+    r = cli(lab, code, "--model", str(lab["run"]), "--out", str(tmp_path / "a"), "--format", "gltf")
+    assert r.exit_code == 0, r.output
+    record = json.loads((tmp_path / "a" / code / export.MATERIAL_JSON).read_text())
+    sure = record["uncertainty"]
+    assert sure["samples"] == 20 and math.isfinite(sure["sigma_brdf"]) and set(sure["sigma"]) == {
+        "normals", "roughness", "specular"}
+    assert sure["expected_l_brdf"] is None and CALIBRATION in sure["why"]  # this run has no calibration
+    for tag in ("normal", "roughness", "specular"):
+        name = export.texture_name(code, f"sigma_{tag}")
+        assert name in record["files"]
+        codes, bits = _codes(tmp_path / "a" / code / name)
+        assert bits == 16 and codes.max() > 0
+
+    run = tmp_path / "run"
+    shutil.copytree(lab["run"], run)
+    cal = Calibration(a=-2.0, b=0.5, s=0.3, dof=10, n=12, mean_x=-3.0, sxx=1.0, level=0.8)
+    (run / CALIBRATION).write_text(json.dumps({"fit": cal.as_dict(),
+                                               "sigma_from": {"samples": 4, "tile": 512, "overlap": 64}}))
+    r = cli(lab, code, "--model", str(run), "--out", str(tmp_path / "b"), "--format", "gltf")
+    assert r.exit_code == 0, r.output
+    sure = json.loads((tmp_path / "b" / code / export.MATERIAL_JSON).read_text())["uncertainty"]
+    assert sure["samples"] == 4  # as its round measured σ_BRDF, which the calibration maps
+    assert sure["expected_l_brdf"] == pytest.approx(float(cal.expected(sure["sigma_brdf"])))
+    assert sure["expected_low"] < sure["expected_l_brdf"] < sure["expected_high"] and sure["expected_level"] == 0.8
+    assert "expected L_BRDF" in r.output
+    r = cli(lab, code, "--model", str(run), "--out", str(tmp_path / "c"), "--samples", "2", "--format", "gltf")
+    sure = json.loads((tmp_path / "c" / code / export.MATERIAL_JSON).read_text())["uncertainty"]
+    assert sure["expected_l_brdf"] is None and "samples 4 (here 2)" in sure["why"]
+    r = cli(lab, code, "--model", str(run), "--out", str(tmp_path / "d"), "--samples", "0", "--format", "gltf")
+    record = json.loads((tmp_path / "d" / code / export.MATERIAL_JSON).read_text())
+    assert record["uncertainty"]["samples"] == 0 and not [f for f in record["files"] if "_sigma_" in f]
+    measured = json.loads(cli(lab, lab["measured"][0], "--out", str(tmp_path / "e"), "--json").stdout)
+    assert measured["materials"][0]["uncertainty"] is None  # measured maps: no σ to give
+
+
 @pytest.mark.parametrize("args, message", [
     (["nope-0000"], "no material with code 'nope-0000'"),
     (["UNMEASURED"], "no measurement and no prediction: no model was named"),
@@ -404,6 +626,8 @@ def test_export_with_a_preview_shows_predicted_beside_measured(lab, tmp_path):
     (["UNMEASURED", "--model", "no-such-run"], "no such run directory"),
     (["MEASURED", "--format", "usd"], "unknown format 'usd'"),
     (["MEASURED", "--all"], "not both"),
+    (["MEASURED", "--normal-convention", "dx"], "--normal-convention 'dx': expected opengl or directx"),
+    (["MEASURED", "--bits", "12"], "--bits 12: expected 16 or 8"),
     (["--campaign", "nope"], "no campaign named 'nope'"),
     ([], "say what to export"),
 ])
