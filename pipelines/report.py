@@ -5,9 +5,14 @@ split, the campaign's earlier rounds (and the other campaigns on the same catalo
 strategy), the picks with their thumbnails and Mitsuba previews, the pool's feature-space map,
 the training curve, timings and the model's identity; it writes both files atomically into
 `runs_dir(cat)/<campaign>/round-<index>/`.  Every accuracy number stands beside the trivial
-predictor's (flat normals, the pool's mean roughness and specular) with the skill; a round whose
-model does not beat it gets a red banner at the top, and so does a round evaluated on no test
-material at all (a library too small for a test split: nothing on the page measures it).
+predictor's (flat normals, the pool's mean roughness and specular) with the skill, for every map
+(pipelines.report_baselines); a round whose model does not beat it on any map gets a red banner at
+the top, and so does one whose σ_BRDF ranks the test errors worse than a random ranking (AUSE), and
+a round evaluated on no test material at all (a library too small for a test split: nothing on the
+page measures it).  The budget panels draw the trivial predictor's line on a scale from 0; changes
+of correlations since the previous round are differences; the picks lead with the expected L_BRDF
+(σ_BRDF read by the round's calibration) and keep σ_BRDF as a detail; thumbnails, previews and the
+validation curve are found again wherever the round wrote them (pipelines.report_files).
 Pieces that are absent (a round still training, the final round that picks nothing, an older
 round evaluated before the trivial predictor and the sparsification curve were measured) are
 said so in words or shown as "—"; where Mitsuba is not installed, the picks table says once how
@@ -29,19 +34,20 @@ from sqlalchemy import func, select
 
 from catalog.db import Catalog, shown
 from catalog.models import Campaign, Family, Material, Measurement, Round, Scan, Score, Selection
-from catalog.names import safe_child
 from pipelines import plots
 from pipelines.campaigns import get_campaign, is_cold_start, next_budget, pool
 from pipelines.formatting import (dump_json, fmt, fmt_pct_change, is_number, pct_change, render_template,
                                   trained_on)
-from pipelines.round_metrics import FIRST_TEST_AT, behind_trivial, round_calibration
+from pipelines.report_baselines import MAP_SKILLS, behind_trivial, changes, ranking_behind_random, skills
+from pipelines.report_files import find_image, shown_path, validation_curve
+from pipelines.round_metrics import FIRST_TEST_AT, round_calibration
 from pipelines.workspace import PREVIEWS, THUMBS, round_dir
 from umat_al.calibration import Calibration, expected_error
 from umat_al.cold_start import TypiclustColdStart
 from umat_al.errors import UmatError
 from umat_al.io import atomic_bytes
 from umat_al.maps import MAPS
-from umat_al.metric_names import SKILL_LABELS, TRIVIAL_KEYS
+from umat_al.metric_names import TRIVIAL_KEYS
 
 class ReportUnavailable(UmatError):
     """There is no round (with metrics) to report on for the campaign/round asked for."""
@@ -109,10 +115,15 @@ def _by_family(per_material: list[dict]) -> list[dict]:
     return out
 
 
-def _picks(s, rnd: Round, folder: Path) -> list[dict]:
-    """The round's selections by rank, with their scores, expected error and the images of them in
-    the round `folder` (relative paths; None where there is none)."""
+def _picks(cat: Catalog, s, rnd: Round, folder: Path) -> list[dict]:
+    """The round's selections by rank, with their scores, expected error and the images of them
+    (pipelines.report_files: relative to the round `folder` where they are in it; None where there is none)."""
     cal = round_calibration(rnd.metrics)
+    ckpt = rnd.checkpoint.path if rnd.checkpoint is not None else None
+
+    def image(kind: str, code: str) -> str | None:
+        return shown_path(find_image(cat, rnd.campaign.name, rnd.index, ckpt, kind, code), folder)
+
     scores: dict[int, Score] = {}
     q = (select(Score, Scan.material_id).join(Scan, Score.scan_id == Scan.id)
          .where(Score.round_id == rnd.id))
@@ -131,13 +142,8 @@ def _picks(s, rnd: Round, folder: Path) -> list[dict]:
                       **{m.score_column: getattr(sc, m.score_column) if sc else None for m in MAPS},
                       **dict(zip(("expected_l_brdf", "expected_low", "expected_high"),
                                  expected_error(cal, sc.sigma_brdf if sc else None))),
-                      "thumbnail": _image(folder, THUMBS, code), "preview": _image(folder, PREVIEWS, code)})
+                      "thumbnail": image(THUMBS, code), "preview": image(PREVIEWS, code)})
     return picks
-
-
-def _image(folder: Path, kind: str, code: str) -> str | None:
-    """`kind/{code}.png` (thumbs, previews) where the round folder has it, else None."""
-    return f"{kind}/{code}.png" if safe_child(folder / kind, f"{code}.png").is_file() else None
 
 
 def _previews(rnd: Round, picks: list[dict]) -> dict | None:
@@ -152,14 +158,20 @@ def _previews(rnd: Round, picks: list[dict]) -> dict | None:
             "missing": sum(1 for p in picks if not p["preview"])}
 
 
-def _score_summary(s, round_id: int) -> dict | None:
-    vals = list(s.scalars(select(Score.sigma_brdf).where(Score.round_id == round_id)))
+def _score_summary(s, rnd: Round) -> dict | None:
+    """σ_BRDF over the round's scored pool scans, and the expected L_BRDF (with its interval) that
+    the round's calibration reads from their median, least and most (None: not calibrated)."""
+    vals = list(s.scalars(select(Score.sigma_brdf).where(Score.round_id == rnd.id)))
     vals = [v for v in vals if math.isfinite(v)]
     if not vals:
         return None
-    return {"n_scored": len(vals), "sigma_brdf_mean": statistics.fmean(vals),
-            "sigma_brdf_median": statistics.median(vals), "sigma_brdf_min": min(vals),
-            "sigma_brdf_max": max(vals)}
+    cal = round_calibration(rnd.metrics)
+    out = {"n_scored": len(vals), "sigma_brdf_mean": statistics.fmean(vals),
+           "sigma_brdf_median": statistics.median(vals), "sigma_brdf_min": min(vals),
+           "sigma_brdf_max": max(vals), "level": cal.level if cal else None}
+    for name, sigma in (("median", out["sigma_brdf_median"]), ("min", min(vals)), ("max", max(vals))):
+        out[f"expected_{name}"], out[f"expected_{name}_low"], out[f"expected_{name}_high"] = expected_error(cal, sigma)
+    return out
 
 
 def _counts(s, camp: Campaign) -> dict[str, int]:
@@ -192,10 +204,15 @@ def _summary(d: dict) -> str:
     parts.append(lb)
     if test.get("angular_deg") is not None:
         parts.append(f"normals off by {fmt(test.get('angular_deg'), 3)}° on average")
-    skills = {label: test.get(f"skill_{k}") for k, label in SKILL_LABELS.items()}
-    if any(v is not None for v in skills.values()):
-        parts.append("skill over the trivial predictor "
-                     + " and ".join(f"{fmt(v, 3)} on {label}" for label, v in skills.items()))
+    gains = [(MAP_SKILLS[k], v) for k, v in d["skills"].items() if v is not None]
+    if gains:
+        said = [f"{fmt(v, 3)} on {label}" for label, v in gains]
+        parts.append("skill over the trivial predictor " + (", ".join(said[:-1]) + " and " if len(said) > 1 else "")
+                     + said[-1])
+    if d["ranking_behind_random"]:
+        rank = d["ranking_behind_random"]
+        parts.append(f"σ_BRDF ranks the test errors worse than a random ranking (AUSE {fmt(rank['ause'], 3)} "
+                     f"against {fmt(rank['ause_random'], 3)})")
     stop = d["stop"] or {}
     if stop.get("stop"):
         parts.append(f"the campaign stopped here by its stopping rule, picking nothing: {stop['why']}")
@@ -220,7 +237,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
         metrics = dict(rnd.metrics or {})
         earlier = [r for r in camp.rounds if r.index < rnd.index and r.metrics]
         prev = earlier[-1] if earlier else None
-        picks = _picks(s, rnd, folder)
+        picks = _picks(cat, s, rnd, folder)
         picked = {p["code"] for p in picks}
         embedding = metrics.get("embedding") or None
         if embedding:
@@ -250,21 +267,27 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
                         "test": dict(metrics.get("test") or {}),
                         "per_material": list(metrics.get("per_material") or []),
                         "sparsification": metrics.get("sparsification")} if metrics else None,
+            "skills": skills(metrics.get("test") or {}) if metrics else {},
             "behind_trivial": behind_trivial(metrics.get("test") or {}),
+            "ranking_behind_random": ranking_behind_random(metrics.get("test") or {}),
             "untested": bool(metrics.get("test")) and not metrics.get("per_material"),
             "first_test_at": FIRST_TEST_AT,
             "previous": None,
             "by_family": _by_family(list(metrics.get("per_material") or [])),
-            "history": _history(s, camp.id),
+            "history": (history := _history(s, camp.id)),
+            "budget_has_test": any(is_number(v) for pts in history.values() for p in pts
+                                   for k, v in p["test"].items() if k in plots.METRICS),
             "cold_start": is_cold_start(rnd),
             "next_budget": next_budget(camp, rnd),
             "picks": picks,
             "previews": _previews(rnd, picks),
-            "scores": _score_summary(s, rnd.id),
+            "scores": _score_summary(s, rnd),
             "embedding": embedding,
             "calibration": metrics.get("calibration"),
             "stop": metrics.get("stop"),
             "train_curve": list(metrics.get("train_curve") or []),
+            "val_curve": validation_curve(ckpt.path if ckpt is not None else None, metrics.get("val_curve")),
+            "checkpoint_step": model.get("steps"),
             "timings": timings,
             "total_s": sum(v for v in timings.values() if isinstance(v, (int, float))) if timings else None,
             "model": model or None,
@@ -274,7 +297,8 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             data["previous"] = {
                 "index": prev.index, "budget": prev.budget, "test": dict(ptest),
                 "l_brdf_change": pct_change(data["metrics"]["test"].get("l_brdf") if data["metrics"] else None,
-                                            ptest.get("l_brdf"))}
+                                            ptest.get("l_brdf")),
+                "changes": changes(data["metrics"]["test"] if data["metrics"] else {}, ptest, plots.METRICS)}
     data["summary"] = _summary(data)
     return data
 
@@ -287,7 +311,7 @@ def _figures(d: dict) -> dict[str, str | None]:
     label = d["campaign"]["label"]
     return {
         "budget": plots.budget_curves(d["history"], highlight=label, marker_budget=d["round"]["budget"])
-        if d["history"] else None,
+        if d["budget_has_test"] else None,
         "sigma_vs_error": plots.sigma_vs_error(per, r=m["test"].get("pearson_sigma_lbrdf"),
                                                sparsification=m.get("sparsification"), ause=m["test"].get("ause"),
                                                ause_random=m["test"].get("ause_random"))
@@ -296,7 +320,8 @@ def _figures(d: dict) -> dict[str, str | None]:
         "reliability": _reliability_figure(d["calibration"], per),
         "embedding": plots.embedding_map(d["embedding"]["points"], method=d["embedding"].get("method", "pca"))
         if d["embedding"] and d["embedding"].get("points") else None,
-        "train_curve": plots.training_curve(d["train_curve"]) if d["train_curve"] else None,
+        "train_curve": plots.training_curve(d["train_curve"], val=d["val_curve"], checkpoint_step=d["checkpoint_step"])
+        if d["train_curve"] or d["val_curve"] else None,
     }
 
 
@@ -325,7 +350,7 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
     picks = data["picks"]
     html = render_template("round_report.html", d=data, maps=MAPS, fig=_figures(data), thumbs=_images(folder, picks, "thumbnail"),
                   previews=_images(folder, picks, "preview"),
-                  metric_labels=plots.METRICS, trivial_names=TRIVIAL_KEYS, skill_names=SKILL_LABELS)
+                  metric_labels=plots.METRICS, trivial_names=TRIVIAL_KEYS, skill_names=MAP_SKILLS)
     folder.mkdir(parents=True, exist_ok=True)
     atomic_bytes(folder / "report.json", dump_json(data), fsync=True)
     atomic_bytes(folder / "report.html", html.encode(), fsync=True)

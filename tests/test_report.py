@@ -437,8 +437,10 @@ def test_the_trivial_predictor_and_the_skill_stand_beside_the_model(written):
     assert f'data-metric="trivial_l_brdf">{test["trivial_l_brdf"]:.4g}<' in row
     assert f'class="num better" data-metric="skill_l_brdf">{test["skill_l_brdf"]:.3g}<' in row
     assert data["behind_trivial"] == {} and 'id="trivial-banner"' not in html
-    assert f"skill over the trivial predictor {test['skill_l_brdf']:.3g} on L_BRDF and " \
-           f"{test['skill_angular_deg']:.3g} on angular error" in data["summary"]
+    rough, spec = (1 - test[k] / test[f"trivial_{k}"] for k in ("rough_l1", "spec_l1"))
+    assert f"skill over the trivial predictor {test['skill_l_brdf']:.3g} on L_BRDF, " \
+           f"{test['skill_angular_deg']:.3g} on angular error, {rough:.3g} on roughness L1 and " \
+           f"{spec:.3g} on specular L1" in data["summary"]
 
 
 def test_a_model_behind_the_trivial_predictor_gets_a_red_banner_at_the_top(lab):
@@ -446,13 +448,15 @@ def test_a_model_behind_the_trivial_predictor_gets_a_red_banner_at_the_top(lab):
     html, data = _write(cat, ids["lab0"])
     test = _round(cat, ids["lab0"]).metrics["test"]
     assert test["skill_l_brdf"] < 0 and test["skill_angular_deg"] < 0
-    assert data["behind_trivial"] == {"L_BRDF": test["skill_l_brdf"], "angular error": test["skill_angular_deg"]}
+    rough, spec = (1 - test[k] / test[f"trivial_{k}"] for k in ("rough_l1", "spec_l1"))  # every map is behind
+    assert data["behind_trivial"] == pytest.approx({"L_BRDF": test["skill_l_brdf"], "angular error":
+                                                    test["skill_angular_deg"], "roughness L1": rough, "specular L1": spec})
     banner = re.search(r'<p class="alarm" id="trivial-banner">(.*?)</p>', html, re.S)
     assert banner and html.index('id="trivial-banner"') < html.index('id="summary"')
     words = " ".join(banner.group(1).split())
     assert words.startswith("This round's model does not beat the trivial predictor")
-    assert f"L_BRDF (skill {test['skill_l_brdf']:.3g}) and angular error (skill {test['skill_angular_deg']:.3g})" \
-           in words
+    assert f"L_BRDF (skill {test['skill_l_brdf']:.3g}), angular error (skill {test['skill_angular_deg']:.3g}), " \
+           f"roughness L1 (skill {rough:.3g}) and specular L1 (skill {spec:.3g})" in words
     assert 'class="num worse" data-metric="skill_angular_deg"' in html
     assert ".alarm {" in html  # red: report.css is inlined
 
