@@ -198,7 +198,7 @@ def train(step: Step) -> str:
         r.timings = _timings(r, train_s=time.perf_counter() - t0)
         tx.event("round.trained", f"{camp.name}/{r.index}", checkpoint=ck.path, step=ck.step, n_train=len(pairs))
     return f"round {rnd.index}: {trained_on(len(pairs), len(val))} for {result.step} of {config.steps} steps" + (
-        f", best at step {ident['step']}" if val else "")
+        f", best at step {ident['step']}" if val and config.select_best else "")
 
 
 
