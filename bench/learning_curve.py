@@ -14,8 +14,8 @@ evaluated on the test split beside the trivial predictor; `--set` changes campai
 and the results of other settings go to their own folder.  Each run's metrics are written to
 OUT/LIBNAME[-SETTINGS]/F-seedS.json as soon as it ends and its model stays beside it in F-seedS/,
 so a killed bench carries on where it stopped when run again.  A row records the settings `umat-al
-synth` made the library with and the commit it ran at; a row of another library in the same folder
-is refused.  The rows are small: `--out bench/results/learning-curve` keeps them in the repository
+synth` made the library with, the round recipe it trained with and the commit it ran at; a row of
+another library or another recipe in the same folder is refused.  The rows are small: `--out bench/results/learning-curve` keeps them in the repository
 (the models beside them are ignored by git), so a curve carries on across machines too.  Prints, per share, mean ± sd over the
 seeds of the test L_BRDF, angular error, Pearson(σ_BRDF, L_BRDF) and the coverage of the 80%
 interval of σ_BRDF's calibration (fitted on the run's validation carve-out, checked on the test
@@ -40,7 +40,7 @@ from catalog.names import safe_child
 from catalog.splits import split_key
 from pipelines.evaluation import calibrate, pool_means, test_metrics
 from pipelines.formatting import fmt
-from pipelines.recipe import AT_CREATION, maps_tiles, parse_settings, round_training, setting
+from pipelines.recipe import AT_CREATION, ROUND_TRAIN, maps_tiles, parse_settings, round_training, setting
 from umat_al import checkpoint
 from umat_al.data import read_library
 from umat_al.strategies import Candidate, stratified_random
@@ -117,8 +117,9 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
         if row.get("library", args.made) != args.made:
             raise SystemExit(f"{result}: measured on another library ({row['library']}) than {args.library} "
                              f"({args.made}); give another --out")
-        recorded = {key: row[key] for key in ("preset", "max_steps", "settings", "subset") if key in row}
-        asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset}
+        recorded = {key: row[key] for key in ("preset", "max_steps", "settings", "subset", "recipe") if key in row}
+        asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset,
+                 "recipe": recipe(args.settings)}
         if any(json.dumps(value, sort_keys=True) != json.dumps(asked[key], sort_keys=True)
                for key, value in recorded.items()):
             raise SystemExit(f"{result}: trained with {json.dumps(recorded, sort_keys=True)}, not "
@@ -140,9 +141,15 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": args.code,
            "preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset,
-           **{k: metrics.get(k) for k in REPORTED}, **calibration}
+           "recipe": recipe(args.settings), **{k: metrics.get(k) for k in REPORTED}, **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
+
+
+def recipe(settings: dict) -> dict:
+    """The round recipe a row trains with: ROUND_TRAIN under the `train` setting (JSON types), so
+    that a row of another default recipe is refused, not mixed in."""
+    return json.loads(json.dumps({**ROUND_TRAIN, **settings.get("train", {})}))
 
 
 def made_with(library: Path) -> dict | None:

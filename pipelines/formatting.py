@@ -95,10 +95,13 @@ def render_template(template: str, **context: Any) -> str:
     return env.get_template(template).render(**context)
 
 
-def trained_on(n_measured: int | None, n_validation: int | None, budget: float | None = None) -> str:
+def trained_on(n_measured: int | None, n_validation: int | None, budget: float | None = None, *,
+               chose: bool = False) -> str:
     """How the round report and `round run` say what a round trained on: its measured materials
-    (`budget` % of the pool), those it fitted and those it held out to choose its checkpoint."""
+    (`budget` % of the pool), those it fitted and those it held out to calibrate σ_BRDF (and, where
+    the round `chose` its checkpoint on them, to choose it)."""
     said = f"trained on {fmt(n_measured)} measured materials" + (f", {fmt(budget)}% of the pool" if budget is not None else "")
     if not n_validation:
         return said
-    return f"{said} ({fmt(n_measured - n_validation)} fitted, {fmt(n_validation)} held out to choose the checkpoint)"
+    use = "choose the checkpoint and calibrate σ_BRDF" if chose else "calibrate σ_BRDF"
+    return f"{said} ({fmt(n_measured - n_validation)} fitted, {fmt(n_validation)} held out to {use})"

@@ -197,7 +197,7 @@ def train(step: Step) -> str:
         r.checkpoint_id = ck.id
         r.timings = _timings(r, train_s=time.perf_counter() - t0)
         tx.event("round.trained", f"{camp.name}/{r.index}", checkpoint=ck.path, step=ck.step, n_train=len(pairs))
-    return f"round {rnd.index}: {trained_on(len(pairs), len(val))} for {result.step} of {config.steps} steps" + (
+    return f"round {rnd.index}: {trained_on(len(pairs), len(val), chose=config.select_best)} for {result.step} of {config.steps} steps" + (
         f", best at step {ident['step']}" if val and config.select_best else "")
 
 
@@ -264,7 +264,8 @@ def evaluate(step: Step) -> str:
     metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
     metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
     write_json_atomic(Path(ck.path) / CALIBRATION, json_safe(metrics["calibration"]))
-    metrics = json_safe({"n_train": len(codes), "n_validation": len(val), "budget": rnd.budget, **metrics,
+    metrics = json_safe({"n_train": len(codes), "n_validation": len(val), "budget": rnd.budget,
+                        "chose_checkpoint": bool(ck.config.get("train", {}).get("select_best")), **metrics,
                       "train_curve": train_curve(Path(ck.path)),
                       "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
                                 "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}})

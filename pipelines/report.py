@@ -196,7 +196,8 @@ def _summary(d: dict) -> str:
         state = r["state"] + (f": {r['error']}" if r.get("error") else "")
         return f"{head}: not evaluated yet (state: {state})."
     test = m.get("test", {})
-    parts = [trained_on(m.get("n_train"), m.get("n_validation"), r["budget"])]
+    parts = [trained_on(m.get("n_train"), m.get("n_validation"), r["budget"],
+                        chose=m.get("chose_checkpoint", True))]
     n_test = len(m.get("per_material", []))
     lb = f"L_BRDF on {n_test} test materials {fmt(test.get('l_brdf'))}"
     if d["previous"] is not None:

@@ -86,6 +86,24 @@ def test_learning_curve_refuses_a_named_result_trained_with_other_settings(synth
     assert not (out / "50-seed0").exists()  # refused before training
 
 
+def test_learning_curve_refuses_a_result_of_another_round_recipe(synth_library, tmp_path):
+    """A row trained before the default recipe changed is not mixed into the new default's rows."""
+    library = synth_library(84, 64, 5)
+    out = tmp_path / f"{library.resolve().name}-probe"
+    out.mkdir()
+    made = json.loads((library / "synth.json").read_text())["settings"]
+    settings = {"min_steps": 1, "samples": 2, "tile": 64, "train": {"batch": 2, "patch": 32}}
+    (out / "50-seed0.json").write_text(json.dumps({"share": 50, "seed": 0, "library": made, "train_s": 1.0,
+                                                  "preset": "tiny", "max_steps": 2, "settings": settings,
+                                                  "subset": "stratified", "recipe": {"lr_g": 0.5}}))
+    done = subprocess.run([sys.executable, str(BENCH), "--library", str(library), "--out", str(tmp_path),
+                           "--name", "probe", *TINY], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    assert done.returncode != 0
+    assert f"{out / '50-seed0.json'}: trained with" in done.stderr and '"lr_g": 0.5' in done.stderr
+    assert not (out / "50-seed0").exists()
+
+
 def test_the_summary_gives_a_spread_only_where_seeds_give_one():
     sys.path.insert(0, str(BENCH.parent))
     from learning_curve import summary

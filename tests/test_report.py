@@ -243,6 +243,14 @@ def test_numbers_in_the_html_match_the_catalog(written):
     assert rnd.metrics["model"]["sha256"] in html
 
 
+def test_trained_on_says_what_the_carve_out_was_for():
+    from pipelines.formatting import trained_on
+
+    assert trained_on(51, 5, 20) == "trained on 51 measured materials, 20% of the pool (46 fitted, 5 held out to calibrate σ_BRDF)"
+    assert trained_on(51, 5, chose=True).endswith("(46 fitted, 5 held out to choose the checkpoint and calibrate σ_BRDF)")
+    assert trained_on(51, 0) == "trained on 51 measured materials"
+
+
 def test_summary_says_what_happened(written):
     cat, ids, _ = written
     html, data = _read(written, "lab1")
@@ -252,7 +260,7 @@ def test_summary_says_what_happened(written):
     change = f"{pct:+.0f}%".replace("-", "−")
     summary = data["summary"]
     assert summary.startswith("Round 1 of campaign lab")
-    assert "trained on 6 measured materials, 50% of the pool (4 fitted, 2 held out to choose the checkpoint)" in summary
+    assert "trained on 6 measured materials, 50% of the pool (4 fitted, 2 held out to choose the checkpoint and calibrate σ_BRDF)" in summary
     assert f"L_BRDF on 6 test materials {now:.4g} ({change} vs round 0)" in summary
     assert "picked 6 for measurement (to reach 100%)" in summary
     assert summary in html

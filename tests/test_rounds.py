@@ -202,7 +202,8 @@ def drive(cat: Catalog, library: Path, *, limit: int = 12) -> list[str]:
 
 
 def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, library, backend):
-    cat = make_lab(tmp_path, library, backend, settings=GAN)
+    # select_best on (the default keeps the last step): the model chosen on the carve-out
+    cat = make_lab(tmp_path, library, backend, settings={"train": {**GAN["train"], "select_best": True}})
     said = " ".join(" ".join(drive(cat, library)).split())
     assert round_states(cat) == [(0, "cold_start", "done", 25.0), (1, "sigma_brdf", "done", 25.0),
                                  (2, "sigma_brdf", "done", 50.0), (3, "sigma_brdf", "done", 100.0)]
@@ -227,7 +228,7 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
             assert m["n_validation"] == len(r.checkpoint.config["validation"]) == m["n_train"] - r.checkpoint.config["n_fit"]
             assert m["n_validation"] > 0 and (f"round {r.index}: trained on {m['n_train']} measured materials "
                                               f"({r.checkpoint.config['n_fit']} fitted, {m['n_validation']} held out "
-                                              "to choose the checkpoint) for 10 of 10 steps") in said
+                                              "to choose the checkpoint and calibrate σ_BRDF) for 10 of 10 steps") in said
             assert set(r.timings) >= {"train_s", "score_s", "evaluate_s"}
         # n_train grows 6 -> 12 -> 24; round 1 scored the 18 unlabelled, round 2 the 12 left.
         assert [r.metrics["n_train"] for r in rounds[1:]] == [6, 12, 24]
