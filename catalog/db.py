@@ -15,12 +15,15 @@ Migrations run one at a time (an advisory lock on PostgreSQL, the write lock on 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
+import sqlite3
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
+from urllib.parse import quote
 
 from alembic import command
 from alembic.config import Config
@@ -31,8 +34,8 @@ from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 
-from catalog import locations
-from catalog.errors import CatalogUnavailable, NotInitialised, UnknownRevision
+from catalog import faults, locations
+from catalog.errors import CatalogError, CatalogUnavailable, NotInitialised, UnknownRevision
 from catalog.locations import RUNS, STORE, sqlite_file
 from catalog.models import Event
 from catalog.store import Staged, Store
@@ -108,7 +111,7 @@ def _parse(url: str) -> URL:
     """`url` as SQLAlchemy reads it; `postgresql://` names psycopg 3, the driver of the extra."""
     try:
         parsed = make_url(url)
-    except ArgumentError:
+    except (ArgumentError, ValueError):  # ValueError: a port that is not a number (host:abc)
         raise CatalogUnavailable(f"{shown(url)}: not a database URL; give a SQLite file path, "
                                  "sqlite:///PATH or postgresql://USER@HOST/DB") from None
     return parsed.set(drivername="postgresql+psycopg") if parsed.drivername == "postgresql" else parsed
@@ -120,11 +123,15 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
     `immediate` (SQLite; what write transactions and migrations use): the driver's own
     transaction handling is off and every transaction starts with BEGIN IMMEDIATE, so it holds
     the write lock from its first statement and includes DDL (an upgrade applies entirely or
-    not at all).  CatalogUnavailable, in one line, for an unknown scheme or a missing driver.
+    not at all).  CatalogUnavailable, in one line, for an unknown scheme, a missing driver or
+    connection arguments the driver cannot take (`?port=abc`).  A SQLite file on a read-only mount
+    is opened read-only and immutable (SQLite cannot create the `-shm` file that WAL mode reads
+    through, and no one can change the file there).  Every engine turns the database faults a
+    user can fix into one-line CatalogErrors (catalog.faults), whatever command meets them.
     """
     parsed = _parse(url)
     try:
-        engine = create_engine(parsed)
+        engine = create_engine(parsed, **_read_only_mount(parsed))
     except NoSuchModuleError:
         raise CatalogUnavailable(f"{shown(url)}: unknown database type {parsed.drivername!r}; give a "
                                  "SQLite file path, sqlite:///PATH or postgresql://USER@HOST/DB") from None
@@ -133,12 +140,37 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
             "install it, or use SQLite or PostgreSQL (the backends UMat-AL is tested on)"
         raise CatalogUnavailable(f"{shown(url)}: the database driver {e.name or parsed.drivername!r} "
                                  f"is not installed; {hint}") from None
+    except (ArgumentError, ValueError) as e:  # connection arguments the driver cannot take (?port=abc)
+        raise CatalogUnavailable(f"{shown(url)}: not a usable database URL ({_first_line(e)})") from None
+    event.listen(engine, "handle_error", functools.partial(_explain, url=url))
     if engine.dialect.name == "sqlite":
         event.listen(engine, "connect", _sqlite_on_connect)
         if immediate:
             event.listen(engine, "connect", _sqlite_driver_transactions_off)
             event.listen(engine, "begin", _sqlite_begin_immediate)
     return engine
+
+
+def _read_only_mount(parsed: URL) -> dict[str, Any]:
+    """create_engine's arguments for a SQLite file on a read-only mount whose WAL holds nothing: a
+    read-only, immutable connection (SQLite's URI form, the path quoted); none otherwise (an
+    immutable connection would not read what a `-wal` file left there holds)."""
+    path = Path(parsed.database or "") if parsed.get_backend_name() == "sqlite" else None
+    if path is None or not path.is_file() or not faults.mounted_read_only(path.absolute().parent):
+        return {}
+    wal = Path(f"{path}-wal")
+    if wal.exists() and wal.stat().st_size > 0:
+        return {}
+    uri = f"file:{quote(str(path.absolute()))}?mode=ro&immutable=1"
+    return {"creator": lambda: sqlite3.connect(uri, uri=True, check_same_thread=False)}
+
+
+def _explain(context: Any, *, url: str) -> None:
+    """handle_error: raise the one-line CatalogError that a database fault means (catalog.faults)."""
+    error = faults.explain(context.original_exception, where(url), sqlite_file(url),
+                           wait_s=SQLITE_BUSY_TIMEOUT_MS / 1000)
+    if error is not None:
+        raise error from None
 
 
 def lock_migrations(connection: Connection) -> None:
@@ -150,16 +182,13 @@ def lock_migrations(connection: Connection) -> None:
         connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK})
 
 
-def damaged(error: BaseException, url: str) -> CatalogUnavailable | None:
-    """For a SQLite error saying the file is damaged or not a database: the one-line error to raise."""
-    orig = getattr(error, "orig", None)
-    code = getattr(orig, "sqlite_errorname", None) if isinstance(error, DBAPIError) else None
-    if code == "SQLITE_NOTADB":
-        return CatalogUnavailable(f"{where(url)}: not a SQLite database ({orig}); pass the catalog's file with --db")
-    if code == "SQLITE_CORRUPT":
-        return CatalogUnavailable(f"{where(url)}: the database file is damaged ({orig}); restore it "
-                                  "from a backup (or pass another --db)")
-    return None
+def damaged(error: BaseException, url: str) -> CatalogError | None:
+    """For a database error a user can fix (a damaged file, a read-only catalog, …): the one-line
+    error to raise (catalog.faults); the engines' handle_error raises it already, this is for a
+    DBAPIError that reaches a caller some other way."""
+    if not isinstance(error, DBAPIError):
+        return None
+    return faults.explain(error.orig, where(url), sqlite_file(url), wait_s=SQLITE_BUSY_TIMEOUT_MS / 1000)
 
 
 def alembic_config(connection: Any = None, *, script_location: Path = MIGRATIONS) -> Config:
@@ -384,6 +413,8 @@ def init_catalog(db: str | None = None, store: str | os.PathLike[str] | None = N
     $UMAT_AL_RUNS) where given, else what the catalog already records, else the defaults."""
     url = resolve_url(db)
     path = sqlite_file(url)
+    if path is not None and path.is_dir():
+        raise faults.is_a_directory(path)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
     catalog = Catalog(url, store=store)  # runs: recorded below; $UMAT_AL_RUNS still overrides it
@@ -412,6 +443,8 @@ def open_catalog(db: str | None = None, store: str | os.PathLike[str] | None = N
     """Open an existing catalog at the current schema; NotInitialised / UnknownRevision if not."""
     url = resolve_url(db)
     path = sqlite_file(url)
+    if path is not None and path.is_dir():
+        raise faults.is_a_directory(path)
     if path is not None and not path.is_file():
         raise NotInitialised(f"{path}: no catalog here; run `umat-al init` to create it (or pass --db)")
     catalog = Catalog(url, store=store)

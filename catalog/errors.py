@@ -41,3 +41,17 @@ class BadName(CatalogError):
     """A code, family or campaign name outside the allowed set (catalog.names), or a path it would escape."""
 
     exit_code = 2
+
+
+class CatalogReadOnly(CatalogError):
+    """The catalog cannot be written: a read-only file, folder or mount, or a read-only database session."""
+
+
+class CatalogLocked(CatalogError):
+    """Another process held the catalog's write lock past the wait; nothing was changed."""
+
+
+class CatalogWriteFailed(CatalogError):
+    """The catalog's database could not be written for lack of space or an I/O error; nothing was changed."""
+
+    exit_code = 74  # sysexits EX_IOERR, as StoreWriteFailed

@@ -1,8 +1,8 @@
 """Check that the catalog's rows and the files they point to agree.
 
 Store files are checked by their hash name; files the catalog points to outside the store (a
-round's model weights in the runs folder) are handed in by the caller as `Outside` entries,
-since where they live is the pipelines' business.  Read-only unless `repair`: then the temp
+round's model weights and report in the runs folder) are handed in by the caller as `Outside`
+entries, since where they live is the pipelines' business.  Read-only unless `repair`: then the temp
 files that killed writes left in the store are removed (nothing else is ever changed).
 """
 
@@ -35,10 +35,11 @@ REFERENCES = (
 
 @dataclass(frozen=True)
 class Outside:
-    """A file the catalog points to outside the store, the sha256 it must have, and which row says so."""
+    """A file the catalog points to outside the store, the sha256 it must have (None: it must only
+    exist, a file that is rewritten such as a round's report), and which row says so."""
 
     path: Path
-    sha256: str
+    sha256: str | None
     where: str  # "checkpoints.sha256 id=3"
 
 
@@ -104,7 +105,7 @@ def fsck(catalog: Catalog, *, outside: Iterable[Outside] = (), repair: bool = Fa
         where = f"{ref.where} ({ref.path})"
         if not ref.path.is_file():
             report.missing.append((ref.sha256, where))
-        elif _hash_of(ref.path) != ref.sha256:
+        elif ref.sha256 is not None and _hash_of(ref.path) != ref.sha256:
             report.corrupt.append((ref.sha256, where))
     report.orphans = [sha for sha in catalog.store.hashes() if sha not in references]
     report.temp_files = catalog.store.temp_files()

@@ -34,7 +34,7 @@ def sqlite_file(url: str) -> Path | None:
     """The file behind a SQLite URL; None for other backends, in-memory databases and non-URLs."""
     try:
         parsed = make_url(url)
-    except ArgumentError:  # catalog.db.make_engine says what is wrong with it
+    except (ArgumentError, ValueError):  # catalog.db.make_engine says what is wrong with it
         return None
     if parsed.get_backend_name() != "sqlite":
         return None

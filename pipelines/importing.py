@@ -6,6 +6,10 @@ rejected, nothing is written and `ImportRejected` carries the full list (file or
 so a curator fixes everything in one go.  Codes and family names must follow `catalog.names`
 (they become file names).  Otherwise all rows and files go in through one
 `Catalog.transaction`, and re-running the same import adds nothing.
+
+Beyond what the readers check: a scan has at least `MIN_SCAN_SIDE` pixels a side, per-map
+measurement files keep 16 bits a sample (`mapio.check_sixteen_bit`), a manifest names each column
+once, and a scan's code is its file's whole stem (only per-map files lose their `_roughness` tag).
 """
 
 from __future__ import annotations
@@ -31,10 +35,14 @@ from pipelines.map_columns import measurement_columns, measurement_hashes
 from umat_al import io
 from umat_al import mapio
 from umat_al.errors import BadManifest, UmatError
+from umat_al.manifest import check_columns
 
 SCAN_SUFFIXES = {".tif", ".tiff", ".png", ".jpg", ".jpeg", ".exr"}
 MAP_SUFFIXES = {".exr", ".png", ".tif", ".tiff"}
 PER_MAP_TAGS = ("_normal", "_roughness", "_specular")
+#: The fewest pixels a scan may have on a side: a model learns from crops of it, and a strip a few
+#: pixels wide holds no texture (a 1000-PPI scan of 16 pixels is 0.4 mm of cloth).
+MIN_SCAN_SIDE = 16
 
 Progress = Callable[[int], None]
 
@@ -106,6 +114,12 @@ def _expand(paths: Sequence[Path], suffixes: set[str], rejected: list) -> list[t
     return out
 
 
+def _code_of(path: Path, column: str) -> str:
+    """A file's material code: a scan's stem as it is (`tagged_roughness.tif` is `tagged_roughness`),
+    a per-map file's stem without its map tag (`M1_roughness.png` is `M1`)."""
+    return _stem_code(path) if column == "maps" else path.stem
+
+
 def _stem_code(path: Path) -> str:
     stem = path.stem
     for tag in PER_MAP_TAGS:
@@ -118,7 +132,9 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
     """Rows of a manifest CSV (code, family, scan, maps); paths relative to its folder."""
     try:
         with open(manifest, newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            check_columns(manifest, reader.fieldnames)
+            rows = list(reader)
             header = set(rows[0].keys()) if rows else set()
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise BadManifest(f"{manifest}: cannot read the manifest ({e})") from None
@@ -133,6 +149,9 @@ def read_manifest(manifest: Path, *, column: str, rejected: list) -> list[_Item]
         code, rel = (row.get("code") or "").strip(), (row.get(column) or "").strip()
         if not code or not rel:
             rejected.append((where, f"empty 'code' or '{column}'"))
+            continue
+        if "\x00" in rel:  # no file name holds one (the OS refuses it)
+            rejected.append((where, f"the '{column}' path holds a NUL byte"))
             continue
         path = root / rel
         if not _inside(path, root):
@@ -150,7 +169,7 @@ def _collect(paths: Sequence[Path], manifest: Path | None, column: str, suffixes
     (catalog.names) is rejected."""
     files = _expand([Path(p) for p in paths], suffixes, rejected)
     if manifest is None:
-        items = [_Item(_stem_code(f), f, str(f), root=root) for f, root in files]
+        items = [_Item(_code_of(f, column), f, str(f), root=root) for f, root in files]
     else:
         items = read_manifest(Path(manifest), column=column, rejected=rejected)
         if paths:
@@ -216,6 +235,7 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
             continue
         try:
             scan = io.read_scan(it.path)
+            _check_scan_size(scan)
         except UmatError as e:
             rejected.append((it.where, str(e)))
             continue
@@ -237,6 +257,14 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
         # rows were not committed yet when we read; on SQLite the transaction waits for it):
         # nothing was stored; check again, and they are "already present" now.
         return _store_scans(cat, checked, device=device, actor=actor)
+
+
+def _check_scan_size(scan: io.Scan) -> None:
+    """UmatError unless the scan has at least MIN_SCAN_SIDE pixels on each side."""
+    h, w = scan.size
+    if min(h, w) < MIN_SCAN_SIDE:
+        raise UmatError(f"{scan.path}: {w}x{h} pixels; a scan must be at least {MIN_SCAN_SIDE} pixels on each "
+                        f"side (rescan the swatch, or crop less)")
 
 
 def _store_scans(cat: Catalog, checked: list[tuple[_Item, io.Scan, str]], *, device: str | None,
@@ -333,6 +361,7 @@ def _store_measurements(cat: Catalog, items: list, rejected: list[tuple[str, str
         mid = mats[it.code][0]
         try:
             files = mapio.map_files(it.path, within=it.root)  # a sibling's link may lead out too: none is read then
+            mapio.check_sixteen_bit(files)  # the README promises 16-bit per-map files
             stack = mapio.read_maps(it.path, within=it.root)
         except UmatError as e:
             rejected.append((it.where, str(e)))

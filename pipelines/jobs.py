@@ -41,7 +41,8 @@ from pipelines.lease import Lease
 from pipelines.map_columns import score_columns
 from pipelines.recipe import maps_tiles, round_training, setting
 from pipelines.round_metrics import headline, train_curve, trivial_warning, untested_warning
-from pipelines.workspace import link_measurement, link_scan, model_dir, npy_bytes, round_dir
+from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, round_dir, run_folder,
+                                 stored_run)
 from umat_al import checkpoint
 from umat_al.checkpoint import CALIBRATION, write_json_atomic
 from umat_al.data import Pair
@@ -158,7 +159,7 @@ def train(step: Step) -> str:
     t0 = time.perf_counter()
     prev = _previous_checkpoint(step, camp) if camp.warm_start else None
     if prev is not None and not run.exists():
-        step.log(f"round {rnd.index}: warm start from the weights of {prev.path}")
+        step.log(f"round {rnd.index}: warm start from the weights of {run_folder(step.cat, prev.path)}")
     for attempt in (1, 2):
         try:
             ckpt = checkpoint.find(run) if run.exists() else None
@@ -167,7 +168,8 @@ def train(step: Step) -> str:
                 step.log(f"round {rnd.index}: resuming training from step {done} of {config.steps}")
             while True:
                 result = run_training(fit, run, config, val_pairs=val, resume=True, progress=step.progress,
-                                      init_weights=prev.path if prev else None, until=done + config.ckpt_every,
+                                      init_weights=run_folder(step.cat, prev.path) if prev else None,
+                                      until=done + config.ckpt_every,
                                       split={"validation": "recipe.validation_split", "fraction":
                                              setting(camp, "val_fraction"), "min": setting(camp, "val_min")})
                 done = result.step
@@ -185,7 +187,7 @@ def train(step: Step) -> str:
     with step.cat.transaction(actor=step.actor) as tx:
         step.lease.fence(tx.session)
         r = tx.session.get(Round, rnd.id)
-        ck = Checkpoint(campaign_id=camp.id, round_id=r.id, path=str(run.resolve()),
+        ck = Checkpoint(campaign_id=camp.id, round_id=r.id, path=stored_run(step.cat, run),
                         sha256=ident["generator_sha256"], preset=camp.preset, step=ident["step"],
                         config={"train": config.as_dict(), "n_train": len(pairs), "n_fit": len(fit),
                                 "validation": [p.code for p in val], "best": result.best,
@@ -198,7 +200,8 @@ def train(step: Step) -> str:
         r.timings = _timings(r, train_s=time.perf_counter() - t0)
         tx.event("round.trained", f"{camp.name}/{r.index}", checkpoint=ck.path, step=ck.step, n_train=len(pairs))
     return f"round {rnd.index}: {trained_on(len(pairs), len(val), chose=config.select_best)} for {result.step} of {config.steps} steps" + (
-        f", best at step {ident['step']}" if val and config.select_best else "")
+        f", best at step {ident['step']}" if val and config.select_best else "") + "".join(
+        f"\n{line}" for line in result.warnings)
 
 
 
@@ -206,9 +209,10 @@ def load_model(step: Step, rnd: Round):
     """The round's trained generator, checked against the Checkpoint row's hash (BadCheckpoint)."""
     with step.cat.session() as s:
         ck = s.get(Checkpoint, rnd.checkpoint_id)
-    model = checkpoint.load_generator(ck.path)
+    run = run_folder(step.cat, ck.path)
+    model = checkpoint.load_generator(run)
     if ck.sha256 and model.checkpoint["generator_sha256"] != ck.sha256:
-        raise BadCheckpoint(f"{ck.path}: generator weights differ from the ones round {rnd.index} "
+        raise BadCheckpoint(f"{run}: generator weights differ from the ones round {rnd.index} "
                             f"was trained to (sha256 {ck.sha256[:12]}…)")
     return model
 
@@ -263,10 +267,11 @@ def evaluate(step: Step) -> str:
                maps_tiles=maps_tiles(camp))
     metrics = test_metrics(model, test, everyone, trivial=pool_means(trained), **how)
     metrics["calibration"] = calibrate(model, val, metrics["per_material"], **how)
-    write_json_atomic(Path(ck.path) / CALIBRATION, json_safe(metrics["calibration"]))
+    run = run_folder(step.cat, ck.path)
+    write_json_atomic(run / CALIBRATION, json_safe(metrics["calibration"]))
     metrics = json_safe({"n_train": len(codes), "n_validation": len(val), "budget": rnd.budget,
                         "chose_checkpoint": bool(ck.config.get("train", {}).get("select_best")), **metrics,
-                      "train_curve": train_curve(Path(ck.path)),
+                      "train_curve": train_curve(run),
                       "model": {"preset": ck.preset, "params": sum(w.numel() for w in model.parameters()),
                                 "checkpoint": ck.path, "sha256": ck.sha256, "steps": ck.step}})
     with step.cat.transaction(actor=step.actor) as tx:

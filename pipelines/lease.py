@@ -41,8 +41,10 @@ from catalog.models import Campaign
 from umat_al.errors import UmatError
 
 EXIT_BUSY = 75
-#: How long a lease lasts without renewal; UMAT_AL_LEASE_SECONDS overrides it.
+#: How long a lease lasts without renewal; UMAT_AL_LEASE_SECONDS overrides it, up to MAX_SECONDS
+#: (a week: the holder renews it every third of it, so a longer one only delays a takeover).
 DEFAULT_SECONDS = 300.0
+MAX_SECONDS = 7 * 24 * 3600.0
 
 
 class CampaignBusy(UmatError):
@@ -99,6 +101,8 @@ def holder_name(holder: str | None) -> str | None:
 
 
 def lease_seconds() -> float:
+    """The lease's duration: $UMAT_AL_LEASE_SECONDS, a number of seconds in (0, MAX_SECONDS], or
+    DEFAULT_SECONDS; UmatError naming the variable for anything else (inf, nan, 1e20, "5m")."""
     value = os.environ.get("UMAT_AL_LEASE_SECONDS")
     if not value:
         return DEFAULT_SECONDS
@@ -106,8 +110,9 @@ def lease_seconds() -> float:
         seconds = float(value)
     except ValueError:
         raise UmatError(f"UMAT_AL_LEASE_SECONDS={value!r} is not a number of seconds") from None
-    if not seconds > 0:
-        raise UmatError(f"UMAT_AL_LEASE_SECONDS={value!r} must be > 0")
+    if not 0 < seconds <= MAX_SECONDS:  # also refuses nan and inf
+        raise UmatError(f"UMAT_AL_LEASE_SECONDS={value!r}: expected seconds > 0 and at most {MAX_SECONDS:g} "
+                        f"(a week; default {DEFAULT_SECONDS:g})")
     return seconds
 
 

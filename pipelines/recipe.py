@@ -68,13 +68,14 @@ ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999)
                                                   "erase_prob": 0.0}}
 
 
-def parse_settings(items: list[str]) -> dict[str, Any]:
-    """`--set KEY=VALUE` items (JSON values where they parse) as Campaign.settings; train.KEY nests."""
+def parse_settings(items: list[str], *, given: str = "--set ") -> dict[str, Any]:
+    """`--set KEY=VALUE` items (JSON values where they parse) as Campaign.settings; train.KEY nests.
+    `given`: how messages say the items were given."""
     out: dict[str, Any] = {}
     for item in items:
         key, eq, text = item.partition("=")
         if not eq:
-            raise UmatError(f"--set {item!r}: expected KEY=VALUE")
+            raise UmatError(f"{given}{item!r}: expected KEY=VALUE")
         try:
             value = json.loads(text)
         except ValueError:
@@ -84,7 +85,7 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
         elif key in DEFAULTS and key != "train":
             out[key] = value
         else:
-            raise UmatError(f"--set {key}: unknown setting; known: "
+            raise UmatError(f"{given}{key}: unknown setting; known: "
                             + ", ".join(k for k in DEFAULTS if k != "train") + ", train.KEY")
     return out
 
@@ -97,8 +98,13 @@ def setting(camp: Campaign, key: str) -> Any:
 def maps_tiles(camp: Campaign) -> tuple[int, int]:
     """(tile, overlap) a campaign's rounds predict the maps in (evaluation, export): `maps_tile`,
     `maps_overlap`, where 0 (campaigns made before they were recorded) means σ's `tile`, `overlap`."""
-    tile = setting(camp, "maps_tile") or setting(camp, "tile")
-    return tile, setting(camp, "maps_overlap") or setting(camp, "overlap")
+    return maps_tiles_of(camp.settings or {})
+
+
+def maps_tiles_of(settings: dict[str, Any]) -> tuple[int, int]:
+    """`maps_tiles` of a campaign whose settings are `settings`."""
+    merged = {**DEFAULTS, **settings}
+    return merged["maps_tile"] or merged["tile"], merged["maps_overlap"] or merged["overlap"]
 
 
 def round_steps(camp: Campaign, n_fit: int, batch: int) -> int:
@@ -140,6 +146,31 @@ def validation_split(camp: Campaign, pairs: list) -> tuple[list, list]:
         raise UmatError(f"campaign {camp.name}: {e}") from None
 
 
+#: The settings that count something: (the least value that works, what it is).  σ needs two MC
+#: samples to have a spread; umat_al.infer.predict_tiled needs tiles of 8 px or more.
+COUNTS: dict[str, tuple[int, str]] = {
+    "samples": (2, "MC-Dropout samples per σ (σ is their spread)"),
+    "score_pixels": (1, "pixels per scan that σ_BRDF is measured at"),
+    "tile": (8, "the side of the tiles σ is predicted in, px"),
+    "overlap": (0, "the overlap of σ's tiles, px"),
+    "maps_tile": (0, "the side of the tiles the maps are predicted in, px (0: σ's)"),
+    "maps_overlap": (0, "the overlap of the maps' tiles, px (0: σ's)"),
+    "score_batch": (1, "the scans scored per committed batch"),
+    "thumb_side": (1, "the side of the worklist's thumbnails, px"),
+    "map_side": (1, "the side of the σ_BRDF maps kept with the scores, px")}
+
+
+def _check_counts(merged: dict[str, Any]) -> None:
+    """UmatError for a COUNTS setting that is not a whole number at least its least value
+    (`maps_tile`: 0, or a tile of at least `tile`'s least value)."""
+    for key, (low, what) in COUNTS.items():
+        value = merged[key]
+        if not isinstance(value, int) or isinstance(value, bool) or value < low \
+                or (key == "maps_tile" and 0 < value < COUNTS["tile"][0]):
+            span = f"0 or >= {COUNTS['tile'][0]}" if key == "maps_tile" else f">= {low}"
+            raise UmatError(f"setting {key}={value!r}: {what}, expected a whole number {span}")
+
+
 def check_settings(settings: dict[str, Any], *, preset: str) -> None:
     """Refuse campaign settings that cannot work, before anything is trained (UmatError); the
     generator's (`train.generator`) are checked by building the `preset`'s generator with them
@@ -163,6 +194,7 @@ def check_settings(settings: dict[str, Any], *, preset: str) -> None:
                 or value < low or (high is not None and value > high):
             span = f"{low}..{high}" if high is not None else f">= {low}"
             raise UmatError(f"setting {key}={value!r}: {what}, expected a number {span}")
+    _check_counts(merged)
     if not isinstance(merged["strategy_params"], dict):
         raise UmatError(f"setting strategy_params={merged['strategy_params']!r}: the strategy's parameters, expected "
                         f"a JSON object such as {{\"penalty\": 0.5}}")

@@ -4,7 +4,8 @@
 split, the campaign's earlier rounds (and the other campaigns on the same catalog, one line per
 strategy), the picks with their thumbnails and Mitsuba previews, the pool's feature-space map,
 the training curve, timings and the model's identity; it writes both files atomically into
-`runs_dir(cat)/<campaign>/round-<index>/`.  Every accuracy number stands beside the trivial
+`runs_dir(cat)/<campaign>/round-<index>/`, the HTML first (report.json then says the pair is
+whole: `pipelines.workspace.report_written`).  Every accuracy number stands beside the trivial
 predictor's (flat normals, the pool's mean roughness and specular) with the skill, for every map
 (pipelines.report_baselines); a round whose model does not beat it on any map gets a red banner at
 the top, and so does one whose σ_BRDF ranks the test errors worse than a random ranking (AUSE), and
@@ -41,7 +42,7 @@ from pipelines.formatting import (dump_json, fmt, fmt_pct_change, is_number, pct
 from pipelines.report_baselines import MAP_SKILLS, behind_trivial, changes, ranking_behind_random, skills
 from pipelines.report_files import find_image, shown_path, validation_curve
 from pipelines.round_metrics import FIRST_TEST_AT, round_calibration
-from pipelines.workspace import PREVIEWS, THUMBS, round_dir
+from pipelines.workspace import PREVIEWS, REPORT_HTML, REPORT_JSON, THUMBS, round_dir, run_folder
 from umat_al.calibration import Calibration, expected_error
 from umat_al.cold_start import TypiclustColdStart
 from umat_al.errors import UmatError
@@ -287,7 +288,8 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
             "calibration": metrics.get("calibration"),
             "stop": metrics.get("stop"),
             "train_curve": list(metrics.get("train_curve") or []),
-            "val_curve": validation_curve(ckpt.path if ckpt is not None else None, metrics.get("val_curve")),
+            "val_curve": validation_curve(run_folder(cat, ckpt.path) if ckpt is not None else None,
+                                          metrics.get("val_curve")),
             "checkpoint_step": model.get("steps"),
             "timings": timings,
             "total_s": sum(v for v in timings.values() if isinstance(v, (int, float))) if timings else None,
@@ -353,6 +355,7 @@ def write_round_report(cat: Catalog, round_id: int) -> Path:
                   previews=_images(folder, picks, "preview"),
                   metric_labels=plots.METRICS, trivial_names=TRIVIAL_KEYS, skill_names=MAP_SKILLS)
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_bytes(folder / "report.json", dump_json(data), fsync=True)
-    atomic_bytes(folder / "report.html", html.encode(), fsync=True)
-    return folder / "report.html"
+    # the page first: report.json says the pair is whole (workspace.report_written)
+    atomic_bytes(folder / REPORT_HTML, html.encode(), fsync=True)
+    atomic_bytes(folder / REPORT_JSON, dump_json(data), fsync=True)
+    return folder / REPORT_HTML

@@ -4,7 +4,8 @@
 A report written by `umat-al report` long after its round ran looks where the round wrote them:
 `pipelines.workspace.thumb_path` / `preview_path` of the catalog's runs folder now, and, where the
 runs folder resolves elsewhere today (UMAT_AL_RUNS set for the cron job, not in the shell; a
-catalog moved), the round folder its Checkpoint row recorded (absolute: `<round>/model`).  Read-only.
+catalog moved), the round folder its Checkpoint row recorded, where that row is absolute (rows
+from before checkpoints were recorded relative to the runs folder: `<round>/model`).  Read-only.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def shown_path(path: Path | None, folder: Path) -> str | None:
         return str(path)
 
 
-def validation_curve(checkpoint_path: str | None, stored: list | None = None) -> list[dict]:
+def validation_curve(checkpoint_path: str | Path | None, stored: list | None = None) -> list[dict]:
     """The validation rows of the round's training ({"step", "l1", "l_brdf", …} every val_every
     steps): as the round's metrics hold them, else from the trainer's history.json in its run folder."""
     rows = stored

@@ -45,7 +45,7 @@ from pipelines.formatting import json_safe
 from pipelines.recipe import setting
 from pipelines.report import write_round_report
 from pipelines.round_metrics import round_calibration
-from pipelines.workspace import round_dir, thumb_path
+from pipelines.workspace import drop_report, report_written, thumb_path
 from umat_al.calibration import expected_error
 from umat_al.errors import UmatError
 from umat_al.strategies import cold_start_name
@@ -134,9 +134,9 @@ def _settle(cat: Catalog, step: jobs.Step) -> tuple[str | None, list[str]]:
 
 
 def _report(cat: Catalog, step: jobs.Step, rnd: Round, reported: set[int]) -> str | None:
-    """Write the round's report if it is missing (evaluated rounds only; once per run)."""
-    if rnd.metrics is None or rnd.id in reported \
-            or (round_dir(cat, step.campaign, rnd.index) / "report.json").is_file():
+    """Write the round's report if it is not whole (missing, or its page lost to a write killed
+    between the two files; evaluated rounds only; once per run)."""
+    if rnd.metrics is None or rnd.id in reported or report_written(cat, step.campaign, rnd.index):
         return None
     reported.add(rnd.id)
     path = write_round_report(cat, rnd.id)
@@ -161,7 +161,7 @@ def _judge(cat: Catalog, step: jobs.Step) -> str:
                                  target=setting(camp, "target_lbrdf"),
                                  why_uncalibrated=((rnd.metrics or {}).get("calibration") or {}).get("why_not"))
     if verdict.stop:
-        (round_dir(cat, step.campaign, step.index) / "report.json").unlink(missing_ok=True)
+        drop_report(cat, step.campaign, step.index)
     with cat.transaction(actor=step.actor) as tx:
         step.lease.fence(tx.session)
         r = tx.session.get(Round, step.round_id)
@@ -354,7 +354,7 @@ def extend(cat: Catalog, campaign: str, budgets: list[float], *, holder: str | N
         shown = ",".join(f"{b:g}" for b in new)
         if not reopen:
             return f"campaign {name}: budgets {shown}"
-        (round_dir(cat, name, rnd.index) / "report.json").unlink(missing_ok=True)
+        drop_report(cat, name, rnd.index)
         return (f"campaign {name}: budgets {shown}; round {rnd.index} picks for {min(budgets):g}% at the next "
                 f"`umat-al round run`")
 

@@ -34,7 +34,7 @@ from catalog.db import Catalog
 from catalog.models import Campaign, Checkpoint, Event, Material, Round, Selection
 from pipelines import lease as leases
 from pipelines.campaigns import is_cold_start, next_budget, pool, target_count
-from pipelines.workspace import model_dir, round_dir
+from pipelines.workspace import model_dir, round_dir, run_folder
 from umat_al.checkpoint import CHECKPOINTS
 from umat_al.checkpoint import find as find_checkpoint
 from umat_al.errors import BadCheckpoint
@@ -162,7 +162,7 @@ def sibling_rounds(cat: Catalog, up: Upcoming, siblings: list[str]) -> list[Sibl
             ck = s.get(Checkpoint, rnd.checkpoint_id) if rnd.checkpoint_id is not None else None
             leased = sib.lease_holder is not None and sib.lease_expires_at is not None \
                 and sib.lease_expires_at > now
-            found.append(SiblingRound(name, rnd.state, Path(ck.path) if ck else None, leased))
+            found.append(SiblingRound(name, rnd.state, run_folder(cat, ck.path) if ck else None, leased))
     return [r for r in found if _frozen_codes(cat, r.campaign, up.index) == up.codes]
 
 

@@ -8,8 +8,15 @@
                             measured, where it is measured), where Mitsuba is installed
         report.html, report.json
 
-A round's Checkpoint row points at its `model/` folder; `model_weights` says which file in it
-holds the weights the row's sha256 names (what `umat-al fsck` checks, beside the store).
+A round's Checkpoint row points at its `model/` folder, recorded relative to the runs folder
+(`stored_run`), as the store and runs folders are to the catalog, so a copied or moved catalog
+folder uses its own models; rows from before, recorded absolute, are still read (`run_folder`).
+`model_weights` says which file in it holds the weights the row's sha256 names, and
+`report_pages` which report files must exist (what `umat-al fsck` checks, beside the store).
+
+A round's report is written report.html first, then report.json: the JSON says the pair is
+whole (`report_written`), so a write killed between the two is written again by the next
+`round run`, never left without its page.
 
 `runs_dir` is the catalog's runs folder (`Catalog.runs`: UMAT_AL_RUNS, else the folder recorded
 at `umat-al init`, else `X.runs/` beside the SQLite file `X.db`, else `./umat-al.runs`).  The store names files by hash without a suffix, so the
@@ -30,7 +37,7 @@ from sqlalchemy import select
 
 from catalog.db import Catalog
 from catalog.fsck import Outside
-from catalog.models import Checkpoint, Measurement, Round, Scan
+from catalog.models import Campaign, Checkpoint, Measurement, Round, Scan
 from catalog.names import safe_child
 from pipelines.map_columns import measurement_hashes
 from umat_al import io as images
@@ -41,6 +48,10 @@ MODEL = "model"
 THUMBS = "thumbs"
 PREVIEWS = "previews"
 DATA = "data"
+REPORT_HTML = "report.html"
+REPORT_JSON = "report.json"  # written after the page: the report is whole once it exists
+#: The states in which an evaluated round has written its report (`round run` writes it on the way there).
+REPORTED_STATES = ("awaiting_labels", "done")
 
 
 def runs_dir(cat: Catalog) -> Path:
@@ -65,6 +76,69 @@ def preview_path(cat: Catalog, campaign: str, index: int, code: str) -> Path:
     return safe_child(round_dir(cat, campaign, index) / PREVIEWS, f"{code}.png")
 
 
+def stored_run(cat: Catalog, run: Path) -> str:
+    """How a Checkpoint row records the run folder `run`: relative to the runs folder where it is
+    in it (POSIX form), else absolute."""
+    full, root = run.resolve(), runs_dir(cat).resolve()
+    return full.relative_to(root).as_posix() if full.is_relative_to(root) else str(full)
+
+
+def run_folder(cat: Catalog, stored: str | None) -> Path | None:
+    """The run folder a Checkpoint row's `path` names: a relative one under the catalog's runs
+    folder.  An absolute one (rows from before) as recorded, unless it lies outside the runs folder
+    and the runs folder holds the same round's model (`CAMPAIGN/round-N/model`): a copied catalog
+    folder then reads its own model, not the original's."""
+    if not stored:
+        return None
+    path = Path(stored)
+    if not path.is_absolute():
+        return runs_dir(cat) / path
+    tail = path.parts[-3:]
+    if len(tail) == 3 and tail[2] == MODEL and tail[1].startswith("round-"):
+        own = runs_dir(cat).joinpath(*tail)
+        if own.is_dir() and not path.resolve().is_relative_to(runs_dir(cat).resolve()):
+            return own
+    return path
+
+
+def report_written(cat: Catalog, campaign: str, index: int) -> bool:
+    """Whether the round's report is whole: report.json (written last) and report.html."""
+    folder = round_dir(cat, campaign, index)
+    return (folder / REPORT_JSON).is_file() and (folder / REPORT_HTML).is_file()
+
+
+def drop_report(cat: Catalog, campaign: str, index: int) -> None:
+    """Mark the round's report as to be written again (its report.json goes; the page stays until then)."""
+    (round_dir(cat, campaign, index) / REPORT_JSON).unlink(missing_ok=True)
+
+
+def report_pages(cat: Catalog) -> list[Outside]:
+    """The report files that must exist because the other of the pair does (no hash: reports are
+    rewritten): the page of every report.json, and the report.json of every page of an evaluated
+    round awaiting labels or done (a write killed between the two).  A round with neither file has
+    no report yet (`round run` or `umat-al report` writes it); one whose report was dropped to be
+    written again (a page, no JSON, while it picks anew) is not yet due."""
+    pages = []
+    with cat.session() as s:
+        rows = s.execute(select(Round.id, Round.index, Round.state, Campaign.name)
+                         .join(Campaign, Round.campaign_id == Campaign.id).order_by(Round.id)).all()
+        for rid, index, state, campaign in rows:
+            folder = round_dir(cat, campaign, index)
+            page, data = (folder / REPORT_HTML).is_file(), (folder / REPORT_JSON).is_file()
+            where = (f"rounds id={rid} report of {campaign} round {index} "
+                     f"(`umat-al report --campaign {campaign} --round {index}` writes it)")
+            if data and not page:
+                pages.append(Outside(folder / REPORT_HTML, None, where))
+            elif page and not data and state in REPORTED_STATES and s.get(Round, rid).metrics:
+                pages.append(Outside(folder / REPORT_JSON, None, where))
+    return pages
+
+
+def outside_files(cat: Catalog) -> list[Outside]:
+    """Every file outside the store that the catalog's rows stand for: the rounds' model weights and report files."""
+    return model_weights(cat) + report_pages(cat)
+
+
 def model_weights(cat: Catalog) -> list[Outside]:
     """Where the generator weights of every round's model live, and their sha256 (what `fsck` checks):
     `RUN/checkpoints/NAME/generator.safetensors`, NAME the checkpoint the round loaded."""
@@ -85,7 +159,7 @@ def model_weights(cat: Catalog) -> list[Outside]:
 
     weights = []
     for ck_id, run, sha, config in rows:
-        root = Path(run) / CHECKPOINTS
+        root = run_folder(cat, run) / CHECKPOINTS
         name = (config or {}).get("checkpoint") or pointer(root, BEST) or pointer(root, LATEST) or LATEST
         weights.append(Outside(root / name / GENERATOR_FILE, sha, f"checkpoints.sha256 id={ck_id}"))
     return weights

@@ -12,7 +12,6 @@ import itertools
 import json
 import math
 import re
-from pathlib import Path
 
 import pytest
 

@@ -26,6 +26,7 @@ from catalog.models import (Campaign, Checkpoint, Event, Family, Material, Measu
 from pipelines.campaigns import create_campaign
 from pipelines.importing import import_measurements, import_scans
 from pipelines.recipe import setting
+from pipelines.workspace import run_folder
 from umat_al.cli import app
 from umat_al.errors import UmatError
 
@@ -213,7 +214,7 @@ def test_a_campaign_runs_to_done_and_never_touches_the_test_split(tmp_path, libr
     with cat.session() as s:
         rounds = list(s.scalars(select(Round).order_by(Round.index)))
         for r in rounds[1:]:
-            trained = set(json.loads((Path(r.checkpoint.path).parent / "data" / "train.json").read_text())["codes"])
+            trained = set(json.loads((run_folder(cat, r.checkpoint.path).parent / "data" / "train.json").read_text())["codes"])
             assert not trained & test
             m = r.metrics
             assert m["n_train"] == len(trained) and m["budget"] == r.budget
@@ -306,7 +307,7 @@ def test_evaluation_stands_beside_the_trivial_predictor(round1, tmp_path, librar
     cat = clone(round1, tmp_path, backend)
     with cat.session() as s:
         r1 = s.scalar(select(Round).where(Round.index == 1))
-        metrics, data = r1.metrics, Path(r1.checkpoint.path).parent / "data"
+        metrics, data = r1.metrics, run_folder(cat, r1.checkpoint.path).parent / "data"
     rows = manifest_rows(library)
     maps = {c: torch.from_numpy(mapio.read_maps(library / rows[c]["maps"]).to_array()) for c in rows}
     trained = json.loads((data / "train.json").read_text())["codes"]
@@ -342,7 +343,7 @@ def test_a_round_with_too_few_validation_materials_says_it_cannot_calibrate(roun
     assert cal["fit"] is None and cal["test"] is None, cal
     assert "cannot calibrate σ_BRDF: 2 validation materials" in cal["why_not"], cal
     assert sorted(p["code"] for p in cal["validation"]) == sorted(ck.config["validation"])
-    assert json.loads((Path(ck.path) / "calibration.json").read_text())["fit"] is None
+    assert json.loads((run_folder(cat, ck.path) / "calibration.json").read_text())["fit"] is None
     assert all(i["expected_l_brdf"] is None for i in json.loads(cli(cat, "next", "--format", "json").output))
     assert "too few validation materials to calibrate" in " ".join(cli(cat, "next").output.split())
     assert "Not calibrated: cannot calibrate" in (round_folder(cat, 1) / "report.html").read_text()
@@ -369,7 +370,7 @@ def test_a_round_calibrates_sigma_on_its_validation_materials(tmp_path, library,
     assert sorted(codes) == sorted(ck.config["validation"]) and len(codes) == 4
     assert not set(codes) & split_test_codes(cat)
     assert cal["fit"] is not None and cal["fit"]["n"] == 4 and cal["fit"]["b"] >= 0
-    assert json.loads((Path(ck.path) / "calibration.json").read_text()) == cal
+    assert json.loads((run_folder(cat, ck.path) / "calibration.json").read_text()) == cal
     with cat.session() as s:
         camp = s.scalar(select(Campaign))
         assert cal["sigma_from"] == {"samples": setting(camp, "samples"), "tile": setting(camp, "tile"),
@@ -504,11 +505,11 @@ def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library, b
         r1, r2 = (s.scalar(select(Round).where(Round.index == i)) for i in (1, 2))
         assert r2.checkpoint.config["steps_done"] == 5  # its own schedule, from round 1's weights
         assert r2.checkpoint.config["init_weights"] == r1.checkpoint.path
-        started = json.loads(Path(r2.checkpoint.path, "config.json").read_text())["data"]["init_weights"]
+        started = json.loads((run_folder(cat, r2.checkpoint.path) / "config.json").read_text())["data"]["init_weights"]
         assert started["generator_sha256"] == r1.checkpoint.sha256  # the model round 1 was scored with
         assert r2.checkpoint.config["warm_start"] is True and r2.metrics["n_train"] == 24
         assert r1.checkpoint.path != r2.checkpoint.path
-    assert Path(r1.checkpoint.path, "checkpoints").is_dir()  # round 1's run is left as it was
+    assert (run_folder(cat, r1.checkpoint.path) / "checkpoints").is_dir()  # round 1's run is left as it was
 
 
 # --- the round's training budget and validation carve-out -----------------------------------------

@@ -26,6 +26,7 @@ import torch
 
 from umat_al import io, mapio
 from umat_al.errors import BadManifest, UmatError
+from umat_al.manifest import check_columns
 
 MANIFEST = "manifest.csv"
 MANIFEST_COLUMNS = ("code", "family", "scan", "maps")
@@ -50,6 +51,7 @@ def read_library(folder: str | Path) -> list[Pair]:
                           f"(make one with `umat-al synth --out DIR`)")
     with manifest.open(newline="") as f:
         reader = csv.DictReader(f)
+        check_columns(manifest, reader.fieldnames)
         missing = [c for c in MANIFEST_COLUMNS if c not in (reader.fieldnames or [])]
         if missing:
             raise BadManifest(f"{manifest}: header {reader.fieldnames} lacks {missing}; "
@@ -136,6 +138,16 @@ def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray, float | None]:
     return rgb, np.ascontiguousarray(stack.to_array()), scan.ppi
 
 
+def _wrap_to(scan: np.ndarray, maps: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scan and maps padded at the bottom and right to at least side×side by repeating the image
+    (a cloth's texture goes on; mirroring would turn the normals' x/y)."""
+    h, w = scan.shape[1:]
+    if h >= side and w >= side:
+        return scan, maps
+    pad = ((0, 0), (0, max(0, side - h)), (0, max(0, side - w)))
+    return np.pad(scan, pad, mode="wrap"), np.pad(maps, pad, mode="wrap")
+
+
 class PairDataset:
     """Pairs loaded on first use and cached; random patches for training."""
 
@@ -165,9 +177,21 @@ class PairDataset:
             self._loaded[i] = item
         return item
 
-    def min_side(self) -> int:
-        """The smallest image side over all pairs (loads every pair)."""
-        return min(min(self[i][0].shape[1:]) for i in range(len(self)))
+    def crop_side(self, patch: int) -> int:
+        """The side of the training crops: `patch`, or the largest pair's shorter side where every
+        pair is smaller (a crop larger than every image would only be padding).  Never the smallest
+        pair's: one odd scan must not shrink every material's crop (loads every pair)."""
+        return min(patch, max(min(self[i][0].shape[1:]) for i in range(len(self))))
+
+    def smaller_than(self, patch: int) -> list[str]:
+        """'CODE (WxH)' of each pair with a side shorter than `patch`: the pairs whose crops are
+        filled out (`sample` pads them, `umat_al.augment.Augment` enlarges them)."""
+        small = []
+        for i, pair in enumerate(self.pairs):
+            h, w = self[i][0].shape[1:]
+            if min(h, w) < patch:
+                small.append(f"{pair.code} ({w}x{h})")
+        return small
 
     def draw(self, batch: int, *, generator: torch.Generator) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """B whole pairs drawn with replacement, as (scan, maps) tensors sharing the cached memory."""
@@ -179,16 +203,13 @@ class PairDataset:
         """(x (B,3,P,P), y (B,5,P,P)): B pairs drawn with replacement, one random crop each.
 
         Every random number comes from `generator`, so the same generator state gives the same
-        batch.  An image smaller than P raises; pick P <= `min_side()`.
+        batch.  An image with a side shorter than P is padded to it by repeating itself (`_wrap_to`).
         """
         idx = torch.randint(len(self), (batch,), generator=generator).tolist()
         xs, ys = [], []
         for i in idx:
-            scan, maps = self[i]
+            scan, maps = _wrap_to(*self[i], patch)
             h, w = scan.shape[1:]
-            if h < patch or w < patch:
-                raise UmatError(f"{self.pairs[i].scan}: {w}x{h} is smaller than the "
-                                f"{patch}px training patch; pass a smaller --patch")
             top = int(torch.randint(h - patch + 1, (1,), generator=generator))
             left = int(torch.randint(w - patch + 1, (1,), generator=generator))
             xs.append(torch.from_numpy(scan[:, top:top + patch, left:left + patch]))

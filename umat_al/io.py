@@ -30,6 +30,8 @@ PPI: "in"/"inch" as is, "cm" times 2.54; no unit, "none" or no XResolution -> No
 Channels: 1 (grayscale) and 2 are refused; RGBA drops alpha (colour as stored, not premultiplied);
 EXR scans need R, G, B channels.
 Float scans must be finite and in [0,1].  TIFF/JPEG Orientation tags are not applied.
+A file of several images (TIFF pages, EXR parts) is refused, and pixels are read in display space
+(an EXR's data window cropped to its display window, or refused): `umat_al.image_layout`.
 
 Decompression bombs are refused from the header, before any pixel is decoded: more than
 `UMAT_AL_MAX_PIXELS` pixels (default 32768²), or more than `UMAT_AL_MAX_BYTES` bytes once decoded
@@ -56,6 +58,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from umat_al.errors import ImageTooLarge, UmatError, UnreadableImage, UnwritableImage
+from umat_al.image_layout import check_single_image, in_display_window
 
 DEFAULT_MAX_PIXELS: int = 32768 * 32768
 MAX_PIXELS_ENV = "UMAT_AL_MAX_PIXELS"
@@ -257,19 +260,21 @@ def opened(path: Path, limit: int) -> Iterator[oiio.ImageInput]:
             raise ImageTooLarge(f"{path}: {spec.width}x{spec.height} pixels x {spec.nchannels} channels would take "
                                 f"{_gb(decoded)} decoded, over the limit of {_gb(most)}; refused before "
                                 f"decoding (raise it with {MAX_BYTES_ENV}=BYTES)")
+        check_single_image(inp, path)
         yield inp
     finally:
         inp.close()
 
 
 def pixels(inp: oiio.ImageInput, path: Path, kind: str = "float") -> np.ndarray:
-    """All channels as (H,W,C): float32 (integer types scaled to [0,1]), or `kind` ("uint8"...)."""
+    """All channels as (H,W,C) in display space (`image_layout.in_display_window`): float32
+    (integer types scaled to [0,1]), or `kind` ("uint8"...)."""
     spec = inp.spec()
     px = inp.read_image(0, 0, 0, spec.nchannels, kind)
     if px is None or inp.has_error:
         why = _one_line(inp.geterror() or oiio.geterror()) or "no pixel data"
         raise UnreadableImage(f"{path}: pixel data is truncated or corrupt ({why})")
-    return np.asarray(px).reshape(spec.height, spec.width, spec.nchannels)
+    return in_display_window(np.asarray(px).reshape(spec.height, spec.width, spec.nchannels), spec, path)
 
 
 def _format(inp: oiio.ImageInput, path: Path) -> str:

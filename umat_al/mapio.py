@@ -3,6 +3,8 @@
 Map stacks (`read_maps`/`write_maps`): one EXR with channels normal.X/.Y/.Z, roughness.Y,
 specular.Y; or three files STEM_normal, STEM_roughness, STEM_specular (.png/.tif/.tiff, 16-bit,
 normals stored rgb = (n+1)/2, +Y up the image).  Colour tags of map files are ignored: they are data.
+`read_maps` also reads 8-bit per-map files (8-bit exported textures); an import of measurements
+refuses them (`check_sixteen_bit`), since the README promises 16 bits.
 
 Reading validates and normalises the stack (`MapStack.validate`, `.normalised`) and names the
 file in every error; writing is atomic, like every write of `umat_al.io`.
@@ -17,10 +19,13 @@ import numpy as np
 import OpenEXR
 
 from umat_al.errors import BadMaps, UnreadableImage, UnwritableImage
+from umat_al.image_layout import sample_bits
 from umat_al.io import FORMATS, Scan, atomic_image, oiio_spec, opened, pixel_limit, pixels, quantise, write_oiio
 from umat_al.maps import CHANNELS, MAP_TAGS, MAPS, MapStack
 
 _MAP_SUFFIXES = (".png", ".tif", ".tiff")
+#: The fewest bits a sample of a measured per-map file keeps (`check_sixteen_bit`).
+SIXTEEN = 16
 
 
 def _stem_of(path: Path) -> str:
@@ -63,6 +68,21 @@ def map_files(path: str | os.PathLike, *, within: str | os.PathLike | None = Non
             if not f.resolve().is_relative_to(root):
                 raise BadMaps(f"{f}: links outside the folder {within}, where its maps must stay")
     return found
+
+
+def check_sixteen_bit(files: list[Path], *, max_pixels: int | None = None) -> None:
+    """BadMaps naming the first per-map file that keeps fewer than 16 bits a sample (an 8-bit or
+    palette PNG), with the precision it loses; an EXR (half or float) passes.  Reads headers only."""
+    limit = pixel_limit(max_pixels)
+    for path in files:
+        if path.suffix.lower() == ".exr":
+            continue
+        with opened(path, limit) as inp:
+            bits, kind = sample_bits(inp.spec(), inp.format_name(), path)
+        if bits < SIXTEEN:
+            raise BadMaps(f"{path}: {kind}, but per-map files are 16-bit: {bits} bits keep {1 << bits} levels "
+                          f"(steps of {1 / ((1 << bits) - 1):.2g} in roughness and specular, against "
+                          f"{1 / 65535:.1g} at 16 bits); save it as a 16-bit PNG or TIFF, or the stack as one EXR")
 
 
 def _read_map_file(path: Path, channels: int, limit: int) -> np.ndarray:

@@ -6,6 +6,9 @@ jitter; plain crops when augmentation is off), one forward of G; if adversarial,
 then a G step on L_G (`umat_al.losses`), with D frozen.  CutMix probability ramps from 0 to
 `losses.cutmix_prob` over the first `cutmix_warmup` steps (Schönfeld et al. 2020 anneal it);
 the ramp does not depend on `steps`, so a run may be extended by resuming with more steps.
+The crop is `patch` for every material (`PairDataset.crop_side`); one smaller than it is filled out
+on its own (enlarged by the augmentation, else padded) and named in a `warning:` line
+(`TrainResult.warnings`, history.json), never by shrinking every material's crop.
 
 Every random number has a home whose state is saved with each checkpoint: torch's global RNG
 (dropout), numpy, python `random`, and private generators for data, augmentation and losses.
@@ -173,6 +176,7 @@ class TrainResult:
     steps: int                            # the run's length (config.steps)
     best: dict[str, float] | None = None  # {"step", select_on: value} of the BEST checkpoint
     stopped: bool = False                 # ended early: `patience` validations without improvement
+    warnings: list[str] = field(default_factory=list)  # `warning: …` lines (materials smaller than the crop)
 
     @property
     def finished(self) -> bool:
@@ -329,7 +333,8 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
                                                  "train": [p.code for p in pairs], "split": split})
     dataset = PairDataset(pairs)
     val_set = PairDataset(val) if val else None
-    patch = min(config.patch, dataset.min_side())
+    patch = dataset.crop_side(config.patch)
+    notes = _small_materials(dataset, patch, enlarged=config.augment)
 
     deterministic = torch.are_deterministic_algorithms_enabled()
     fill = torch.utils.deterministic.fill_uninitialized_memory
@@ -380,7 +385,8 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
                  "best": best, "stale": stale, "stopped": stopped}
         checkpoint.save(out, step=step, generator=G, discriminator=D, state=state, meta=meta)
         checkpoint.write_json_atomic(out / "history.json", {
-            "step": step, "steps": config.steps, "patch": patch, "train": flushed(), "val": val_history,
+            "step": step, "steps": config.steps, "patch": patch, **({"warnings": notes} if notes else {}),
+            "train": flushed(), "val": val_history,
             "best": best, "stopped": stopped, "seconds": time.perf_counter() - t_start})
 
     def validate_and_select() -> None:
@@ -444,7 +450,19 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
         torch.utils.deterministic.fill_uninitialized_memory = fill
     G.eval()
     return TrainResult(step=step, run_dir=out, history=flushed(), val_history=val_history, model=G,
-                       seconds=time.perf_counter() - t_start, best=best, stopped=stopped, steps=config.steps)
+                       seconds=time.perf_counter() - t_start, best=best, stopped=stopped, steps=config.steps,
+                       warnings=notes)
+
+
+def _small_materials(dataset: PairDataset, patch: int, *, enlarged: bool) -> list[str]:
+    """A `warning:` line naming the materials smaller than the crop (each filled out on its own;
+    the others keep their crops), or none."""
+    small = dataset.smaller_than(patch)
+    if not small:
+        return []
+    how = "enlarged to it" if enlarged else "padded to it by repeating"
+    return [f"warning: {len(small)} of {len(dataset)} training materials are smaller than the {patch}px "
+            f"training crop, each {how} (the others keep their crops): {', '.join(small)}"]
 
 
 class _Progress:

@@ -186,7 +186,7 @@ def fsck(repair: Annotated[bool, typer.Option(
              "--repair", help="Remove the temp files that killed writes left in the store.")] = False,
          db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
     """Check that every file the catalog points to exists with the right hash: stored scans, maps and
-    σ maps, and the rounds' model weights in the runs folder.  Changes nothing, unless --repair.
+    σ maps, and the rounds' model weights and reports in the runs folder.  Changes nothing, unless --repair.
 
     Exits 1 when a file is missing or corrupt.
     Example: umat-al fsck
@@ -194,10 +194,10 @@ def fsck(repair: Annotated[bool, typer.Option(
     from catalog.db import open_catalog
     from catalog.fsck import fsck as run
     from catalog.store import TEMP_DIR
-    from pipelines.workspace import model_weights
+    from pipelines.workspace import outside_files
 
     with open_catalog(db, store) as cat:
-        report = run(cat, outside=model_weights(cat), repair=repair)
+        report = run(cat, outside=outside_files(cat), repair=repair)
     problems = len(report.missing) + len(report.corrupt)
     if as_json:
         console.print_json(json.dumps({"checked": report.checked, "missing": report.missing,

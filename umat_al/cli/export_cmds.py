@@ -125,6 +125,7 @@ def _campaign_model(cat, s, campaign) -> Model | None:
 
     from catalog.models import Checkpoint, Round
     from pipelines.recipe import maps_tiles
+    from pipelines.workspace import run_folder
     from umat_al.checkpoint import load_generator
     from umat_al.errors import BadCheckpoint
 
@@ -133,13 +134,14 @@ def _campaign_model(cat, s, campaign) -> Model | None:
     if rnd is None:
         return None
     ck = s.get(Checkpoint, rnd.checkpoint_id)
-    generator = load_generator(ck.path)
+    run = run_folder(cat, ck.path)
+    generator = load_generator(run)
     if ck.sha256 and generator.checkpoint["generator_sha256"] != ck.sha256:
-        raise BadCheckpoint(f"{ck.path}: generator weights differ from the ones round {rnd.index} of campaign "
+        raise BadCheckpoint(f"{run}: generator weights differ from the ones round {rnd.index} of campaign "
                             f"{campaign.name} was trained to (sha256 {ck.sha256[:12]}…); `umat-al fsck` checks them")
     return Model(generator, *maps_tiles(campaign),
                  {"kind": "predicted", "campaign": campaign.name, "round": rnd.index, **generator.checkpoint},
-                 Path(ck.path))
+                 run)
 
 
 def _run_model(run: Path) -> Model:

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from umat_al.cli import app
-from umat_al.cli._common import PRESET_HELP, JsonOption, console, err_console, user_errors
+from umat_al.cli._common import PRESET_HELP, JsonOption, console, err_console, user_errors, writes_into
 from umat_al.metric_names import SKILL_LABELS, TABLE2_KEYS
 
 ModelOption = Annotated[Path, typer.Option("--model", help="Training run directory (umat-al train --out).")]
@@ -47,17 +47,20 @@ def train(data_dir: Annotated[Path, typer.Argument(help="Library folder with man
                          val_every=val_every, ckpt_every=ckpt_every)
     split = {"library": str(Path(data_dir).resolve()), "fraction": holdout, "seed": seed,
              "rule": "per family, the round(fraction*n) codes with the smallest sha256(f'{seed}:{code}')"}
-    result = run_training(train_pairs, out, config, val_pairs=held, resume=resume, progress=not json_out,
-                          split=split)
+    with writes_into(out):
+        result = run_training(train_pairs, out, config, val_pairs=held, resume=resume, progress=not json_out,
+                              split=split)
     summary = {"run": str(out), "step": result.step, "train_materials": len(train_pairs),
                "held_out": len(held), "seconds": round(result.seconds, 2),
                "last": result.history[-1] if result.history else {},
-               "val": result.val_history[-1] if result.val_history else {}}
+               "val": result.val_history[-1] if result.val_history else {}, "warnings": result.warnings}
     if json_out:
         console.print_json(json.dumps(summary))
         return
     console.print(f"trained {out} to step {result.step} on {len(train_pairs)} materials "
                   f"({len(held)} held out) in {result.seconds:.1f} s")
+    for line in result.warnings:  # materials smaller than the crop
+        console.print(line, markup=False, highlight=False)
     if summary["val"]:
         console.print("validation: " + ", ".join(f"{k} {v:.4g}" for k, v in summary["val"].items() if k != "step"))
 
@@ -108,7 +111,8 @@ def predict(scans: Annotated[list[Path], typer.Argument(help="Scan files (TIFF, 
                           f"{how['samples']} --tile {how['tile']} --overlap {how['overlap']})", highlight=False)
     results = []
     for path in scans:
-        result = save_prediction(generator, path, folders[path], **how, calibration=cal)
+        with writes_into(out):
+            result = save_prediction(generator, path, folders[path], **how, calibration=cal)
         results.append(result)
         if not json_out:
             sigma = f", σ_BRDF {result['sigma_brdf']:.4f}" if result.get("sigma_brdf") is not None else ""

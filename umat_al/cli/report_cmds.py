@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from umat_al.cli import app
-from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors, writes_into
 
 
 @app.command()
@@ -28,7 +28,7 @@ def report(
     from catalog.db import open_catalog
     from pipelines.report import find_round, write_round_report
 
-    with open_catalog(db, store) as cat:
+    with open_catalog(db, store) as cat, writes_into(cat.runs):
         path = write_round_report(cat, find_round(cat, campaign=campaign, index=round_index))
     if as_json:
         console.print_json(json.dumps({"html": str(path), "json": str(path.with_suffix(".json"))}))

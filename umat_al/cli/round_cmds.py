@@ -16,7 +16,8 @@ from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, 
 from pipelines.recipe import DEFAULTS
 from umat_al.cli import app
 from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
-                                 listed, user_errors)
+                                 listed, user_errors, writes_into)
+from umat_al.cli._console import TextConsole, labelled
 from umat_al.strategies import STRATEGIES
 
 campaigns = typer.Typer(help="Create and list active-learning campaigns.", no_args_is_help=True)
@@ -29,7 +30,7 @@ CampaignOption = Annotated[Optional[str], typer.Option(
 
 
 def _say(text: str) -> None:
-    console.print(text, soft_wrap=True, highlight=False)
+    console.print(text, soft_wrap=True)
 
 
 def _num(value, digits: int = 4) -> str:
@@ -39,10 +40,8 @@ def _num(value, digits: int = 4) -> str:
 def _print_whole(table: Table) -> None:
     """Print at the table's natural width, even past a narrow terminal's: every value whole
     ("sigma_b…" tells a curator nothing); the terminal wraps the long lines."""
-    from rich.console import Console
-
     need = console.measure(table, options=console.options.update_width(10_000)).maximum
-    (console if need <= console.width else Console(width=need)).print(table)
+    (console if need <= console.width else TextConsole(width=need)).print(table)
 
 
 def _name(header: str, values: list[str]) -> Column:
@@ -143,6 +142,29 @@ def campaign_extend(
         _say(extend(cat, name, parse_budgets(budgets)))
 
 
+@campaigns.command("set")
+@user_errors
+def campaign_set(
+    settings: Annotated[list[str], typer.Argument(help="KEY=VALUE, as `campaign create --set` takes them "
+                                                       "(train.KEY for the trainer's).", show_default=False)],
+    campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None,
+) -> None:
+    """Change settings of a campaign from its next step on (one stuck on a setting that cannot work
+    goes on); refused, with the reason, where a round's meaning would change with them: the maps'
+    tiles once a round is evaluated in them, σ's samples, tiles and pixels inside a round that has
+    measured σ with them.
+
+    Example: umat-al campaign set samples=8 train.batch=4 --campaign lab
+    """
+    from catalog.db import open_catalog
+    from pipelines.campaign_settings import change_settings
+    from pipelines.recipe import parse_settings
+
+    changes = parse_settings(settings, given="setting ")
+    with open_catalog(db, store) as cat:
+        _say(change_settings(cat, campaign, changes))
+
+
 @campaigns.command("list")
 @user_errors
 def campaign_list(db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
@@ -194,10 +216,9 @@ def round_run(campaign: CampaignOption = None, db: DbOption = None, store: Store
 
     def log(line: str) -> None:
         warning = line.startswith("warning:")  # e.g. a model that does not beat the trivial predictor
-        err_console.print(line, style="yellow" if warning else None, markup=not warning, highlight=False,
-                          soft_wrap=True)
+        err_console.print(line, style="yellow" if warning else None, soft_wrap=True)
 
-    with open_catalog(db, store) as cat:
+    with open_catalog(db, store) as cat, writes_into(cat.runs):
         result = run(cat, campaign, log=log, progress=sys.stderr.isatty())
     if as_json:
         console.print_json(json.dumps(result.as_dict()))
@@ -232,23 +253,29 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     if as_json:
         console.print_json(json.dumps(st))
         return
+    if st["rounds"]:
+        _print_rounds(st["rounds"])
+    sel = st["selections"]
+    where = (f"round {st['round']} {st['state']}{' (finished)' if st['campaign_done'] else ''}"
+             if st["round"] is not None else "no round yet (the first `umat-al round run` starts round 0)")
+    _say(f"campaign {st['campaign']}: {where}; labelled {st['labeled']}/{st['pool']}; "
+         f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
+    _say(_stopped(st["stopped"]) if st["stopped"] else f"stopping rule: {st['stop_rule']}")
+    if st["lease"]["holder"]:
+        _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
+             f"(expires {st['lease']['expires']})")
+    if st["error"]:
+        console.print(labelled("last error:", "red", st["error"]), soft_wrap=True)
+
+
+def _print_rounds(rounds: list[dict]) -> None:
     table = Table("round", "budget %", "strategy", "state", "trained on", "L_BRDF", "angular °", "train s",
                   box=box.SIMPLE_HEAD)
-    for r in st["rounds"]:
+    for r in rounds:
         table.add_row(str(r["index"]), _num(r["budget"]), r["strategy"], r["state"],
                       "—" if r["n_train"] is None else str(r["n_train"]), _num(r["l_brdf"]),
                       _num(r["angular_deg"]), _num(r["timings"].get("train_s"), 3))
     _print_whole(table)
-    sel = st["selections"]
-    _say(f"campaign {st['campaign']}: round {st['round']} {st['state']}"
-                  f"{' (finished)' if st['campaign_done'] else ''}; labelled {st['labeled']}/{st['pool']}; "
-                  f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
-    _say(_stopped(st["stopped"]) if st["stopped"] else f"stopping rule: {st['stop_rule']}")
-    if st["lease"]["holder"]:
-        _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
-                      f"(expires {st['lease']['expires']})")
-    if st["error"]:
-        _say(f"[red]last error:[/red] {st['error']}", highlight=False)
 
 
 @app.command("next")
