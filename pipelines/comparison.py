@@ -78,23 +78,35 @@ class Unit:
 
 # --- reading the rounds ----------------------------------------------------------------------------
 
-def _train_set(cat: Catalog, campaign: str, index: int) -> str | None:
-    """A short fingerprint of the codes a round trained on (rounds freeze them in data/train.json)."""
-    try:
-        codes = json.loads((round_dir(cat, campaign, index) / "data" / "train.json").read_text())["codes"]
-    except (OSError, ValueError, KeyError):
+def train_set_id(codes: list[str] | None) -> str | None:
+    """A short fingerprint of the codes a round trained on (None where they are not known)."""
+    if codes is None:
         return None
     return hashlib.sha256("\n".join(sorted(codes)).encode()).hexdigest()[:16]
 
 
-def _point(cat: Catalog, camp: Campaign, r: Round) -> dict[str, Any]:
+def _train_set(cat: Catalog, campaign: str, index: int) -> str | None:
+    """The fingerprint of the codes a round trained on (rounds freeze them in data/train.json)."""
+    try:
+        codes = json.loads((round_dir(cat, campaign, index) / "data" / "train.json").read_text())["codes"]
+    except (OSError, ValueError, KeyError):
+        return None
+    return train_set_id(codes)
+
+
+def point(campaign: str, index: int, budget: float, metrics: dict[str, Any], timings: dict[str, Any] | None,
+          train_set: str | None) -> dict[str, Any]:
     """An evaluated round as the comparison reads it: budget, training set, test metrics, timings."""
-    return {"round": r.index, "budget": r.budget, "n_train": r.metrics.get("n_train"),
-            "train_set": _train_set(cat, camp.name, r.index), "test": dict(r.metrics.get("test") or {}),
-            "timings": dict(r.timings or {}),
+    return {"round": index, "budget": budget, "n_train": metrics.get("n_train"), "train_set": train_set,
+            "test": dict(metrics.get("test") or {}), "timings": dict(timings or {}),
             "per_material": {row["code"]: {k: row.get(k) for k in PER_MATERIAL}
-                             for row in r.metrics.get("per_material") or []},
-            "report": f"../{camp.name}/round-{r.index}/report.html"}
+                             for row in metrics.get("per_material") or []},
+            "report": f"../{campaign}/round-{index}/report.html"}
+
+
+def _point(cat: Catalog, camp: Campaign, r: Round) -> dict[str, Any]:
+    """An evaluated round of the catalog as the comparison reads it (`point`)."""
+    return point(camp.name, r.index, r.budget, r.metrics, r.timings, _train_set(cat, camp.name, r.index))
 
 
 def _facts(s, unit: Unit, camp: Campaign, rounds: list[Round], pts: list[dict]) -> dict[str, Any]:

@@ -3,10 +3,10 @@
 `run_experiment` imports a library (every scan, and the measurements of the test split only),
 creates one campaign per (strategy, seed) with the same budgets, preset and steps, and drives
 them round by round with the simulated gonioreflectometer (`pipelines.simulate_lab`), taking
-the campaigns in turn so that, if it is stopped, every one has reached about the same budget.
-All campaigns share one catalog with `labels="campaign"`: a campaign trains only on the
-materials it requested itself (see `pipelines.campaigns`), so a measurement revealed for one
-strategy never leaks into another's training set.
+the campaigns in turns (a round of each per turn) so that, if it is stopped (or `turns` says
+when), every one has reached about the same budget.  All campaigns share one catalog with
+`labels="campaign"`: a campaign trains only on the materials it requested itself (see
+`pipelines.campaigns`), so a measurement revealed for one strategy never leaks into another's.
 
 Seeds.  Every campaign of a seed has that seed, so its cold start is the same seeded,
 family-stratified pick for every strategy (the comparison checks it), and a round that trains
@@ -21,6 +21,13 @@ The campaigns are not judged by the stopping rule (setting `stopping` false, unl
 says otherwise): every strategy reaches every budget, and the comparison says, post hoc, where
 the rule would have stopped each one.
 
+Records.  The experiment records every round as it goes in its records folder in the repository
+(`experiments/NAME`, `pipelines.experiment_records`; `pipelines.experiment_sync`).  Before
+anything trains, a run checks them against its settings, its code and its library
+(`pipelines.experiment_checks`, which also writes a missing synthetic library again), and
+rebuilds from them every campaign the catalog lacks (`pipelines.experiment_restore`): a fresh
+clone, with no catalog, library or runs folder, carries on where the records stop.
+
 Run again, it carries on where it stopped (finished rounds are not redone) and rewrites the
 comparison report: `runs_dir(cat)/experiment-<name>/experiment_report.html` and `.json`
 (`pipelines.comparison`).
@@ -30,11 +37,9 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,152 +47,57 @@ from rich.console import Console
 from sqlalchemy import select
 
 from catalog.db import Catalog, init_catalog, shown
-from catalog.errors import BadName
-from catalog.names import check_campaign_name
 from catalog.models import Campaign, Material, Measurement, Round
 from pipelines import shared_models
-from pipelines.campaigns import (DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, check_budgets, create_campaign,
-                                 is_finished)
+from pipelines.campaigns import DEFAULT_STEPS, create_campaign, is_finished
 from pipelines.comparison import Unit, write_report
+from pipelines.experiment_checks import check_code, check_library, check_settings
+from pipelines.experiment_config import (CAMPAIGN_SETTINGS, EXPERIMENT_KEY, ExperimentConfig, ExperimentMismatch,
+                                         check_config, check_seeds, differences, manifest_of, parse_seeds,
+                                         seeds_text)
+from pipelines.experiment_config import extends as _extends, have as _have, wanted as _wanted
+from pipelines.experiment_records import BadRecords, Records
+from pipelines.experiment_restore import restore, restore_split
+from pipelines.experiment_sync import Provenance, campaign_entry, sync
+from pipelines.experiment_workers import deal, run_workers, worker_config
 from pipelines.importing import import_measurements, import_scans
-from pipelines.recipe import AT_CREATION
+from pipelines.provenance import commit, numbers_code
 from pipelines.rounds import extend as extend_campaign, run as run_rounds
 from pipelines.simulate_lab import simulate_lab
-from umat_al.errors import BadManifest, UmatError
-from umat_al.strategies import PAPER_STRATEGIES, STRATEGIES, check_campaign_strategy
+from umat_al.errors import UmatError
+from umat_al.strategies import STRATEGIES
+
+__all__ = ["CAMPAIGN_SETTINGS", "EXPERIMENT_KEY", "ExperimentConfig", "ExperimentMismatch", "ExperimentResult",
+           "check_seeds", "deal", "import_library", "parse_seeds", "recorded_seeds", "run_experiment"]
 
 Log = Callable[[str], None]
 BASELINE = "random"
-#: The key of Campaign.settings that says which experiment (name, seeds) a campaign belongs to.
-EXPERIMENT_KEY = "experiment"
-#: What an experiment's campaigns have unless its settings say otherwise: run every budget (the
-#: comparison says where the stopping rule would have stopped them).
-CAMPAIGN_SETTINGS = {"stopping": False}
-#: The environment variable that gives a worker process its catalog's URL.
-WORKER_DB = "UMAT_AL_EXPERIMENT_DB"
-
-
-class ExperimentMismatch(UmatError):
-    """An experiment of that name exists with other settings (or the catalog holds other materials)."""
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0,1,2' -> [0, 1, 2], checked by `check_seeds`."""
-    items = [v.strip() for v in text.split(",")]
-    if not any(items):
-        raise UmatError(f"--seeds {text!r}: give at least one seed, comma-separated (--seeds 0,1,2)")
-    try:
-        seeds = [int(v) for v in items if v]
-    except ValueError:
-        raise UmatError(f"--seeds {text!r}: expected comma-separated whole numbers like 0,1,2") from None
-    return check_seeds(seeds)
-
-
-def check_seeds(seeds: list[int]) -> list[int]:
-    """The seeds of an experiment: at least one, none negative, none twice."""
-    shown = ",".join(str(s) for s in seeds)
-    if not seeds:
-        raise UmatError("--seeds: the list is empty; give at least one seed (--seeds 0,1,2)")
-    negative = [s for s in seeds if s < 0]
-    if negative:
-        raise UmatError(f"--seeds {shown}: {negative[0]} is negative; seeds are whole numbers >= 0")
-    twice = sorted({s for s in seeds if seeds.count(s) > 1})
-    if twice:
-        raise UmatError(f"--seeds {shown}: seed {twice[0]} is given twice; each seed runs every strategy "
-                        f"once, so give each seed once")
-    return list(seeds)
-
-
-@dataclass
-class ExperimentConfig:
-    """Everything an experiment is run with (what `umat-al experiment` parses)."""
-
-    library: Path
-    strategies: list[str] = field(default_factory=lambda: list(PAPER_STRATEGIES))
-    budgets: list[float] = field(default_factory=lambda: list(DEFAULT_BUDGETS))
-    preset: str = DEFAULT_PRESET
-    steps: int | None = None
-    seed: int = 0
-    seeds: list[int] | None = None  # every strategy with each of these seeds (checked); None: [seed]
-    name: str | None = None
-    db: str | None = None          # default: ./experiment-<name>.db
-    settings: dict[str, Any] = field(default_factory=dict)  # Campaign.settings (samples, train.batch, …)
-    units: list[tuple[str, int]] | None = None  # the (strategy, seed) campaigns this process drives; None: all
-
-    @property
-    def experiment(self) -> str:
-        """The experiment's name: --name, else the library folder's."""
-        return self.name or Path(self.library).resolve().name
-
-    @property
-    def seed_list(self) -> list[int]:
-        """The experiment's seeds, in increasing order (the order given does not matter)."""
-        return sorted(self.seeds) if self.seeds is not None else [self.seed]
-
-    def campaign(self, strategy: str, seed: int | None = None) -> str:
-        """The campaign of `strategy` with `seed`: `<name>-<strategy>`, and `-s<seed>` with several seeds."""
-        seeds = self.seed_list
-        seed = seeds[0] if seed is None else seed
-        return f"{self.experiment}-{strategy}" if len(seeds) == 1 else f"{self.experiment}-{strategy}-s{seed}"
-
-    def all_units(self) -> list[Unit]:
-        """Every (strategy, seed) campaign, seed by seed: the order rounds are taken in."""
-        return [Unit(strategy, seed, self.campaign(strategy, seed))
-                for seed in self.seed_list for strategy in self.strategies]
-
-    def driven(self) -> list[Unit]:
-        """The campaigns this process drives: all, or a worker's share."""
-        if self.units is None:
-            return self.all_units()
-        mine = {(str(st), int(seed)) for st, seed in self.units}
-        return [u for u in self.all_units() if (u.strategy, u.seed) in mine]
 
 
 @dataclass
 class ExperimentResult:
-    """Where the comparison report is, and what it concluded."""
+    """Where the comparison report and the records are, and what the report concluded."""
 
     html: Path
     json: Path
     url: str  # the catalog's, as it may be shown (password hidden)
     finished: bool
     beats_random: dict[str, Any] | None
+    records: Path | None = None
+    turns: int | None = None  # the turns this run stopped after (None: it ran until nothing was left)
 
 
-def _manifest(library: Path) -> Path:
-    """The library's manifest.csv (BadManifest, with how to make one, where there is none)."""
-    manifest = library / "manifest.csv" if library.is_dir() else library
-    if not manifest.is_file():
-        raise BadManifest(f"{manifest}: no such manifest; --library is a folder with manifest.csv "
-                          f"(make one with `umat-al synth --out DIR`)")
-    return manifest
+def import_library(cat: Catalog, library: Path, *, log: Log, test_split: list[str] | None = None,
+                   where: Path | None = None) -> dict[str, int]:
+    """Every scan of the library, and the measurements of the test split (what rounds are judged on).
 
-
-def _check(config: ExperimentConfig) -> None:
-    """Refuse settings that cannot work, before anything is written."""
-    if not config.strategies:
-        raise UmatError("give at least one strategy (--strategies sigma_brdf,random)")
-    if len(set(config.strategies)) != len(config.strategies):
-        raise UmatError(f"--strategies {','.join(config.strategies)}: a strategy is named twice")
-    for name in config.strategies:
-        check_campaign_strategy(name)  # UnknownStrategy lists the known ones
-    check_budgets(config.budgets)
-    check_seeds(list(config.seeds) if config.seeds is not None else [config.seed])
-    try:  # the name makes its campaigns' names and folders, and the default ./experiment-NAME.db
-        check_campaign_name(config.experiment, "experiment name")
-        for unit in config.all_units():
-            check_campaign_name(unit.campaign)
-    except BadName as e:
-        raise BadName(f"{e}" + ("" if config.name else "; the name is the library folder's: pass --name NAME")) \
-            from None
-
-
-def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
-    """Every scan of the library, and the measurements of the test split (what rounds are judged on)."""
-    manifest = _manifest(library)
+    `test_split`: the test split the records (`where`) hold, given to materials created now."""
+    manifest = manifest_of(library)
     scans = import_scans(cat, manifest=manifest, actor="experiment")
     with open(manifest, newline="", encoding="utf-8") as fh:
         rows = {r["code"].strip(): r for r in csv.DictReader(fh)}
+    if test_split is not None:
+        restore_split(cat, test_split, set(scans.added), where)
     with cat.session() as s:
         mats = dict(s.execute(select(Material.code, Material.split)).all())
         measured = set(s.scalars(select(Material.code).join(Measurement)))
@@ -211,11 +121,6 @@ def import_library(cat: Catalog, library: Path, *, log: Log) -> dict[str, int]:
 
 # --- the campaigns -------------------------------------------------------------------------------
 
-def _seeds_text(seeds: list[int]) -> str:
-    """Seeds as the command line gives them: `--seed 3` or `--seeds 0,1,2`."""
-    return f"--seed {seeds[0]}" if len(seeds) == 1 else f"--seeds {','.join(str(s) for s in seeds)}"
-
-
 def recorded_seeds(cat: Catalog, experiment: str) -> list[int] | None:
     """The seeds an existing experiment was run with (None: no campaign of it yet).
 
@@ -235,7 +140,7 @@ def recorded_seeds(cat: Catalog, experiment: str) -> list[int] | None:
         return None
     if any(seeds != found[0] for seeds in found):
         raise ExperimentMismatch(f"experiment {experiment}: its campaigns record different seeds "
-                                 f"({'; '.join(_seeds_text(x) for x in found)}); pick another --name or --db")
+                                 f"({'; '.join(seeds_text(x) for x in found)}); pick another --name or --db")
     return found[0]
 
 
@@ -243,39 +148,15 @@ def _check_seeds_unchanged(cat: Catalog, config: ExperimentConfig) -> None:
     """Refuse to carry on an existing experiment with other seeds."""
     have = recorded_seeds(cat, config.experiment)
     if have is not None and have != config.seed_list:
-        raise ExperimentMismatch(f"experiment {config.experiment} was run with {_seeds_text(have)} "
-                                 f"(asked: {_seeds_text(config.seed_list)}); run again with {_seeds_text(have)} "
+        raise ExperimentMismatch(f"experiment {config.experiment} was run with {seeds_text(have)} "
+                                 f"(asked: {seeds_text(config.seed_list)}); run again with {seeds_text(have)} "
                                  f"to carry on, or pick another --name or --db for other seeds")
 
 
-def _wanted(config: ExperimentConfig, steps: int, seed: int) -> dict[str, Any]:
-    """The settings a campaign of this experiment with `seed` has (what a re-run compares)."""
-    record = {"name": config.experiment, "seeds": config.seed_list}
-    return {"budgets": [float(b) for b in config.budgets], "preset": config.preset, "steps": steps, "seed": seed,
-            "settings": {"labels": "campaign", **CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: record}}
-
-
-def _have(camp: Campaign, want: dict[str, Any]) -> dict[str, Any]:
-    """An existing campaign's settings, in `_wanted`'s form."""
-    settings = dict(camp.settings or {})
-    if EXPERIMENT_KEY not in settings and len(want["settings"][EXPERIMENT_KEY]["seeds"]) == 1:
-        settings[EXPERIMENT_KEY] = want["settings"][EXPERIMENT_KEY]  # made before seeds were recorded
-    for key, value in CAMPAIGN_SETTINGS.items():  # made before the stopping rule: never judged by it
-        settings.setdefault(key, value)
-    for key in AT_CREATION.keys() - want["settings"].keys():  # what its creation recorded unasked: not
-        settings.pop(key, None)                              # the experiment's choice (DEFAULTS before)
-    return {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset, "steps": camp.steps,
-            "seed": camp.seed, "settings": settings}
-
-
-def _extends(have: dict[str, Any], want: dict[str, Any]) -> bool:
-    """Whether `want` is `have` with budgets added after its last: the experiment carried further."""
-    old, new = have["budgets"], want["budgets"]
-    return len(new) > len(old) and new[:len(old)] == old and {**have, "budgets": new} == want
-
-
-def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) -> list[Unit]:
-    """One campaign per (strategy, seed), created or (when re-run) checked to be the same experiment."""
+def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log,
+               recorded: dict[str, dict] | None = None) -> list[Unit]:
+    """One campaign per (strategy, seed), created (with the settings `recorded` holds for it, where the
+    records have it) or, when re-run, checked to be the same experiment."""
     _check_seeds_unchanged(cat, config)
     units = config.all_units()
     for unit in units:
@@ -284,19 +165,21 @@ def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log) 
             camp = s.scalar(select(Campaign).where(Campaign.name == unit.campaign))
             have = None if camp is None else _have(camp, want)
             strategy = None if camp is None else camp.strategy
+        entry = (recorded or {}).get(unit.campaign)
         if camp is None:
+            settings = {k: v for k, v in entry["settings"].items() if k != "labels"} if entry else \
+                {**CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]}
             create_campaign(cat, unit.campaign, strategy=unit.strategy, budgets=config.budgets,
                             preset=config.preset, steps=steps, seed=unit.seed, labels="campaign",
-                            settings={**CAMPAIGN_SETTINGS, **config.settings,
-                                      EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]},
-                            actor="experiment")
-            log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})")
+                            settings=settings, actor="experiment")
+            log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})"
+                + (", with its recorded settings" if entry else ""))
         elif _extends(have, want) and strategy == unit.strategy:
             more = want["budgets"][len(have["budgets"]):]
             log(extend_campaign(cat, unit.campaign, more, actor="experiment"))
             _record_campaign_settings(cat, unit.campaign)
         elif have != want or strategy != unit.strategy:
-            differ = ", ".join(f"{k} {have[k]} (asked: {want[k]})" for k in want if have[k] != want[k])
+            differ = differences(have, want)
             raise ExperimentMismatch(f"campaign {unit.campaign} exists with other settings: {differ or strategy}; "
                                      f"re-run with the same settings to carry on, or pick another --name or --db")
         else:
@@ -323,6 +206,53 @@ def _finished(cat: Catalog, name: str) -> bool:
         return is_finished(camp, last)
 
 
+# --- the records -------------------------------------------------------------------------------------
+
+def _preflight(config: ExperimentConfig, records: Records, steps: int, *,
+               log: Log) -> tuple[Provenance, dict | None]:
+    """The checks against the records, before anything is written but a missing library; the provenance
+    every record of this run carries, and experiment.json's data (None for a new experiment)."""
+    exp = records.experiment()
+    if exp is None and records.campaigns():
+        raise BadRecords(f"{records.experiment_file}: missing beside the round records in {records.root}; restore "
+                         f"it from git (git checkout -- {records.experiment_file}) or give another --records")
+    if exp is not None:
+        check_settings(records, exp, config, steps)
+    made, code = commit(), numbers_code()
+    check_code(records, config, made, code)
+    library = check_library(records, exp, config, log=log)
+    return Provenance(config.experiment, made, code, library), exp
+
+
+def _worker_provenance(config: ExperimentConfig, records: Records) -> Provenance:
+    """A worker's provenance: the library as its parent checked it (experiment.json)."""
+    library = (records.experiment() or {}).get("library") or {}
+    return Provenance(config.experiment, commit(), numbers_code(),
+                      {"synth": library.get("synth"), "sha256": library.get("sha256")})
+
+
+def _record_experiment(cat: Catalog, records: Records, exp: dict | None, prov: Provenance,
+                       config: ExperimentConfig) -> None:
+    """experiment.json, new, or grown by new campaigns and budgets (what it held is kept: earlier
+    budgets in its history)."""
+    with cat.session() as s:
+        now = {c.name: campaign_entry(c) for c in s.scalars(select(Campaign).where(
+            Campaign.name.in_([u.campaign for u in config.all_units()])))}
+        test = sorted(s.scalars(select(Material.code).where(Material.split == "test")))
+        pool = len(list(s.scalars(select(Material.id).where(Material.split == "pool"))))
+    old = (exp or {}).get("campaigns") or {}
+    history = list((exp or {}).get("history") or [])
+    history += [{"campaign": n, "budgets": old[n]["budgets"], "commit": prov.commit}
+                for n in old if n in now and now[n]["budgets"] != old[n]["budgets"]]
+    data = {"experiment": prov.experiment, "seeds": config.seed_list,
+            "library": {**prov.library, "test_split": (exp or {}).get("library", {}).get("test_split", test),
+                        "pool": pool},
+            "began": (exp or {}).get("began") or {"commit": prov.commit, "code": prov.code},
+            "campaigns": {**old, **now}, "history": history}
+    if exp is None or {k: exp.get(k) for k in data} != data:
+        records.write_experiment(data)
+
+
 # --- driving the rounds ----------------------------------------------------------------------------
 
 def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
@@ -344,8 +274,9 @@ def _advance(cat: Catalog, name: str, library: Path, *, log: Log) -> bool:
     return False
 
 
-def _turn(cat: Catalog, todo: list[str], siblings: dict[str, list[str]], library: Path, *, log: Log) -> list[str]:
-    """Every campaign of `todo` one round; returns those not finished.
+def _turn(cat: Catalog, todo: list[str], siblings: dict[str, list[str]], library: Path, *, log: Log,
+          after: Callable[[str], None] = lambda _: None) -> list[str]:
+    """Every campaign of `todo` one round (`after` each: its records); returns those not finished.
 
     Before its round, a campaign adopts the models of its siblings (same seed) that trained on
     the very materials it is about to train on (`shared_models.reuse`).  One whose next model
@@ -357,6 +288,7 @@ def _turn(cat: Catalog, todo: list[str], siblings: dict[str, list[str]], library
         shared_models.reuse(cat, name, siblings[name], wait=name in later, log=log)
         if _advance(cat, name, library, log=log):
             finished.add(name)
+        after(name)
     return [n for n in todo if n not in finished]
 
 
@@ -367,89 +299,65 @@ def _siblings(units: list[Unit]) -> dict[str, list[str]]:
 
 def run_experiment(config: ExperimentConfig, *, log: Log = lambda _: None, jobs: int = 1,
                    report: bool = True) -> ExperimentResult | None:
-    """Import, create, drive every campaign to its last budget, and write the comparison report.
+    """Check the records, import, create (or rebuild from the records), drive every campaign to its
+    last budget (or for `config.turns` turns), recording each round, and write the comparison report.
 
     `jobs` > 1 drives the campaigns in that many worker processes (the campaigns dealt out
     among them, one torch thread each), which share nothing but the catalog; the rounds are
     the same as with one process.  `report=False` (the workers) writes no comparison report.
     """
-    _check(config)
+    check_config(config)
     if jobs < 1:
         raise UmatError(f"--jobs {jobs}: expected 1 or more worker processes")
-    library = Path(config.library)
-    _manifest(library)
+    library, records, steps = Path(config.library), Records(config.records_root), config.steps or DEFAULT_STEPS
+    worker = config.units is not None
+    prov, exp = (_worker_provenance(config, records), None) if worker else _preflight(config, records, steps, log=log)
     cat = init_catalog(config.db or f"experiment-{config.experiment}.db")
     try:
-        import_library(cat, library, log=log)
-        units = _campaigns(cat, config, config.steps or DEFAULT_STEPS, log=log)
+        split = None if worker or exp is None else exp["library"]["test_split"]
+        import_library(cat, library, log=log, test_split=split, where=records.experiment_file)
+        units = _campaigns(cat, config, steps, log=log, recorded=None if exp is None else exp.get("campaigns"))
+        if not worker:
+            restore(cat, records, [u.campaign for u in units], manifest_of(library), log=log)
+            _record_experiment(cat, records, exp, prov, config)
+
+        def record(name: str) -> None:
+            sync(cat, records, name, prov, log=log)
+
+        for unit in config.driven():
+            record(unit.campaign)
         siblings = _siblings(units)
         todo = [u.campaign for u in config.driven() if not _finished(cat, u.campaign)]
+        turns = 0
         if jobs > 1 and len(todo) > 1:
-            _workers(config, cat.url, [u for u in config.driven() if u.campaign in todo], jobs, log=log)
+            run_workers(config, cat.url, [u for u in config.driven() if u.campaign in todo], jobs, log=log)
+            for unit in units:
+                record(unit.campaign)
             todo = []
-        while todo:  # in turns: every campaign one round, then the next round of each
-            todo = _turn(cat, todo, siblings, library, log=log)
+        while todo and (config.turns is None or turns < config.turns):  # every campaign one round, then the next
+            todo = _turn(cat, todo, siblings, library, log=log, after=record)
+            turns += 1
             if report:
                 write_report(cat, config.experiment, units)  # partial results after every turn
+        if todo:
+            log(f"stopped after {turns} turns (--turns {config.turns}); run the same command again to carry on")
         if not report:
             return None
         html, data = write_report(cat, config.experiment, units)
         return ExperimentResult(html=html, json=html.with_suffix(".json"), url=shown(cat.url),
                                 finished=all(_finished(cat, u.campaign) for u in units),
-                                beats_random=data["beats_random"])
+                                beats_random=data["beats_random"], records=records.root,
+                                turns=turns if todo else None)
     finally:
         cat.close()
-
-
-def deal(units: list[Unit], jobs: int) -> list[list[Unit]]:
-    """`units` in at most `jobs` contiguous groups of nearly equal size.
-
-    Contiguous in the seed-by-seed order: the strategies of one seed mostly land in one
-    worker, which trains their shared rounds once and reuses the model for the others.
-    """
-    n = min(jobs, len(units))
-    size, extra = divmod(len(units), n)
-    groups, start = [], 0
-    for i in range(n):
-        end = start + size + (1 if i < extra else 0)
-        groups.append(units[start:end])
-        start = end
-    return groups
-
-
-def _label(unit: Unit, config: ExperimentConfig) -> str:
-    """A campaign as the worker lines name it: its strategy, and its seed when there are several."""
-    return unit.strategy if len(config.seed_list) == 1 else f"{unit.strategy} (seed {unit.seed})"
-
-
-def _workers(config: ExperimentConfig, url: str, units: list[Unit], jobs: int, *, log: Log) -> None:
-    """Drive `units` in `jobs` worker processes (`python -m pipelines.experiment CONFIG`)."""
-    groups = deal(units, jobs)
-    # cores are shared out by processes, not threads; the URL goes by the environment, not the
-    # command line, which every user of the machine can read (`ps`) with its password
-    env = {**os.environ, "OMP_NUM_THREADS": "1", WORKER_DB: url}
-    procs = []
-    for group in groups:
-        worker = {**asdict(config), "library": str(config.library), "db": None,
-                  "units": [[u.strategy, u.seed] for u in group]}
-        log(f"worker {len(procs) + 1} of {len(groups)}: {', '.join(_label(u, config) for u in group)}")
-        procs.append((group, subprocess.Popen([sys.executable, "-m", "pipelines.experiment", json.dumps(worker)],
-                                              env=env)))
-    failed = [(group, proc.wait()) for group, proc in procs]
-    failed = [(group, rc) for group, rc in failed if rc != 0]
-    if failed:
-        raise UmatError("experiment workers failed: "
-                        + "; ".join(f"{', '.join(_label(u, config) for u in g)} (exit {rc})" for g, rc in failed)
-                        + "; run the same command again to carry on")
 
 
 def _worker(argv: list[str]) -> int:
     """A worker of `run_experiment(jobs=N)`: drive the given campaigns, write no report."""
     console = Console(stderr=True)
-    fields = json.loads(argv[0])
-    config = ExperimentConfig(**{**fields, "library": Path(fields["library"]), "db": os.environ[WORKER_DB]})
     try:
-        run_experiment(config, log=lambda line: console.print(line, highlight=False, soft_wrap=True), report=False)
+        run_experiment(worker_config(json.loads(argv[0])),
+                       log=lambda line: console.print(line, highlight=False, soft_wrap=True), report=False)
     except UmatError as e:
         console.print(f"error: {e}", highlight=False, soft_wrap=True)
         return e.exit_code

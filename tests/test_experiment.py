@@ -67,7 +67,8 @@ def _catalog(db: Path, library: Path):
 def _run(library: Path, db: Path, *extra: str, seed: tuple[str, ...] = ("--seed", "1")):
     return runner.invoke(app, ["experiment", "--library", str(library), "--strategies", ",".join(STRATEGIES),
                                "--budgets", "50,100", "--preset", "tiny", "--steps", "10", *seed,
-                               "--name", "tiny", "--db", str(db), "--json", *_sets(FAST), *extra])
+                               "--name", "tiny", "--db", str(db), "--records", str(db.parent / "records"), "--json",
+                               *_sets(FAST), *extra])
 
 
 def _report(cat) -> dict:
@@ -205,9 +206,13 @@ def test_running_again_with_other_settings_is_refused(experiment):
     cat, library, db, *_ = experiment
     result = runner.invoke(app, ["experiment", "--library", str(library), "--strategies", "sigma_brdf",
                                  "--budgets", "50,100", "--preset", "tiny", "--steps", "99", "--seed", "1",
-                                 "--name", "tiny", "--db", str(db)])
+                                 "--name", "tiny", "--db", str(db), "--records", str(db.parent / "no-records")])
     assert result.exit_code == 2
-    assert "campaign tiny-sigma_brdf exists with other settings" in result.output
+    assert "campaign tiny-sigma_brdf exists with other settings: steps 10 (asked: 99)" in result.output
+    result = _run(library, db, "--steps", "99")  # the same refused by the records, before the catalog is opened
+    assert result.exit_code == 2
+    assert "experiment.json: campaign tiny-sigma_brdf is recorded with other settings: steps 10 (asked: 99)" \
+        in result.output
 
 
 def test_every_evaluated_round_has_its_report(experiment):
@@ -297,6 +302,18 @@ def test_the_shared_rounds_are_trained_once_per_seed(seeded):
                 assert rounds[0].metrics["test"] == pytest.approx(rounds[1].metrics["test"], nan_ok=True)
 
 
+def test_the_workers_record_their_campaigns_rounds(seeded):
+    from pipelines.experiment_records import Records, RoundRecord
+
+    cat, library, db, *_ = seeded
+    records = Records(db.parent / "records")
+    for strategy in STRATEGIES:
+        for seed in (0, 1):
+            recs = records.rounds(f"tiny-{strategy}-s{seed}")
+            assert [r.index for r in recs] == [0, 1, 2] and all(isinstance(r, RoundRecord) for r in recs)
+            assert recs[2].done is not None and recs[1].picks is not None and recs[1].weights.is_file()
+
+
 def test_running_again_changes_nothing(seeded):
     cat, library, db, *_ = seeded
     folder = runs_dir(cat) / "experiment-tiny"
@@ -305,7 +322,7 @@ def test_running_again_changes_nothing(seeded):
         n_rounds = s.scalar(select(func.count()).select_from(Round))
     result = run_experiment(ExperimentConfig(library=library, strategies=list(STRATEGIES), budgets=[50, 100],
                                              preset="tiny", steps=10, seeds=[1, 0], name="tiny", db=str(db),
-                                             settings=FAST))  # the same seeds in another order
+                                             settings=FAST, records=str(db.parent / "records")))  # seeds reordered
     assert result.finished
     with cat.session() as s:
         assert s.scalar(select(func.count()).select_from(Round)) == n_rounds
@@ -314,9 +331,9 @@ def test_running_again_changes_nothing(seeded):
 
 
 @pytest.mark.parametrize("seed, message", [
-    (("--seeds", "0,1,2"), "experiment tiny was run with --seeds 0,1 (asked: --seeds 0,1,2)"),
-    (("--seeds", "1"), "experiment tiny was run with --seeds 0,1 (asked: --seed 1)"),
-    (("--seed", "0"), "experiment tiny was run with --seeds 0,1 (asked: --seed 0)"),
+    (("--seeds", "0,1,2"), "experiment tiny is recorded with --seeds 0,1 (asked: --seeds 0,1,2)"),
+    (("--seeds", "1"), "experiment tiny is recorded with --seeds 0,1 (asked: --seed 1)"),
+    (("--seed", "0"), "experiment tiny is recorded with --seeds 0,1 (asked: --seed 0)"),
 ])
 def test_carrying_on_with_other_seeds_is_refused(seeded, seed, message):
     cat, library, db, *_ = seeded

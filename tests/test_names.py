@@ -264,7 +264,7 @@ def test_errors_and_reports_never_show_the_password(catalog):
 
 def test_experiment_workers_get_the_url_by_environment_not_command_line(monkeypatch):
     """A command line is public (`ps`); a process's environment is its user's."""
-    from pipelines import experiment
+    from pipelines import experiment, experiment_workers
 
     started = []
 
@@ -275,15 +275,15 @@ def test_experiment_workers_get_the_url_by_environment_not_command_line(monkeypa
         def wait(self) -> int:
             return 0
 
-    monkeypatch.setattr(experiment.subprocess, "Popen", FakeProcess)
+    monkeypatch.setattr(experiment_workers.subprocess, "Popen", FakeProcess)
     config = experiment.ExperimentConfig(library=Path("lib"), strategies=["sigma_brdf", "random"], name="e")
-    experiment._workers(config, SECRET_URL, config.all_units(), 2, log=lambda _: None)
+    experiment_workers.run_workers(config, SECRET_URL, config.all_units(), 2, log=lambda _: None)
     assert len(started) == 2
     for argv, env in started:
         assert "SECRET" not in " ".join(argv)
-        assert env[experiment.WORKER_DB] == SECRET_URL
+        assert env[experiment_workers.WORKER_DB] == SECRET_URL
     seen = []
     monkeypatch.setattr(experiment, "run_experiment", lambda cfg, **_: seen.append(cfg))
-    monkeypatch.setenv(experiment.WORKER_DB, SECRET_URL)
+    monkeypatch.setenv(experiment_workers.WORKER_DB, SECRET_URL)
     assert experiment._worker([started[0][0][-1]]) == 0
     assert seen[0].db == SECRET_URL and seen[0].units == json.loads(started[0][0][-1])["units"]

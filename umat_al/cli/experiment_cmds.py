@@ -1,5 +1,7 @@
 """`umat-al experiment`: the paper's active-learning experiment, one campaign per strategy and
-seed on one catalog, then the comparison report (pipelines.experiment, pipelines.comparison)."""
+seed on one catalog, recorded in the repository as it goes, then the comparison report
+(pipelines.experiment, pipelines.comparison); `umat-al experiment-table`: the docs' tables,
+rendered from those records (pipelines.experiment_table)."""
 
 from __future__ import annotations
 
@@ -45,6 +47,12 @@ def experiment(
         "--db", help="Catalog for the experiment, URL or SQLite file (default: ./experiment-NAME.db).")] = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes driving the campaigns "
                                       "(one torch thread each); use the number of cores.")] = 1,
+    records: Annotated[Optional[str], typer.Option(
+        "--records", help="Folder the experiment records every round in, and carries on from (commit it) "
+                          "(default: ./experiments/NAME).")] = None,
+    turns: Annotated[Optional[int], typer.Option(
+        "--turns", help="Stop after this many turns (a round of every campaign each); run the same command "
+                        "again to carry on. Default: until every campaign is finished.")] = None,
     as_json: JsonOption = False,
 ) -> None:
     """Run the paper's active-learning experiment: one campaign per strategy and seed, then a comparison report.
@@ -56,7 +64,12 @@ def experiment(
     random.  With the option --jobs N, the campaigns run in N processes side by side (the same
     rounds as one process).
 
-    Run again with the same arguments, it carries on where it stopped.
+    Run again with the same arguments, it carries on where it stopped.  Every round is recorded
+    as it goes in experiments/NAME (the option --records DIR), to be committed: with no catalog,
+    runs folder or library (a fresh clone), the same command rebuilds them from those records
+    (the library from its recorded synth settings) without training a finished round again, and
+    carries on.  Records of another library, other settings or a code version that changes a
+    round's numbers are refused before anything trains.
 
     Example: umat-al experiment --library lib --strategies sigma_brdf,random --budgets 10,20,40 --preset tiny --steps 200 --seeds 0,1,2
     """
@@ -71,7 +84,7 @@ def experiment(
     config = ExperimentConfig(library=library, strategies=_csv(strategies, "strategy"),
                               budgets=parse_budgets(budgets), preset=preset, steps=steps, seed=seed or 0,
                               seeds=parse_seeds(seeds) if seeds is not None else None, name=name,
-                              db=db, settings=parse_settings(options or []))
+                              db=db, settings=parse_settings(options or []), records=records, turns=turns)
 
     def say(line: str) -> None:
         err_console.print(line, highlight=False, soft_wrap=True)
@@ -79,6 +92,29 @@ def experiment(
     result = run_experiment(config, log=say, jobs=jobs)
     if as_json:
         console.print_json(json.dumps({"html": str(result.html), "json": str(result.json), "catalog": result.url,
-                                       "finished": result.finished, "beats_random": result.beats_random}))
+                                       "records": str(result.records), "finished": result.finished,
+                                       "turns": result.turns, "beats_random": result.beats_random}))
     else:
         console.print(str(result.html), highlight=False, soft_wrap=True)
+
+
+@app.command("experiment-table")
+@user_errors
+def experiment_table(
+    records: Annotated[Path, typer.Argument(help="An experiment's records folder (experiments/NAME).")],
+    metrics: Annotated[str, typer.Option("--metrics", help="Comma-separated test metrics to show.")]
+    = "l_brdf,angular_deg",
+    by_seed: Annotated[bool, typer.Option("--by-seed", help="Add every evaluated round, seed by seed.")] = False,
+) -> None:
+    """Print an experiment's tables as markdown, from its records: per budget and strategy the mean over
+    seeds, against random the paired difference with its t-interval over seeds and bootstrap interval
+    over test materials, and the share of the pool each strategy needs to match random.
+
+    The tables in the docs are pasted from this command, never typed.
+
+    Example: umat-al experiment-table experiments/lab --metrics l_brdf,angular_deg --by-seed
+    """
+    from pipelines.experiment_records import Records
+    from pipelines.experiment_table import render
+
+    typer.echo(render(Records(records), tuple(_csv(metrics, "metric")), seeds=by_seed), nl=False)
