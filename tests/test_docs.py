@@ -1,8 +1,10 @@
 """The README cannot drift from the CLI: every command is documented, and every command has an
-`Example:` in its help."""
+`Example:` in its help. The docs speak of the product as it is: no numbered work periods, issue
+numbers or paths of one machine."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -10,7 +12,8 @@ import typer.main
 
 from umat_al.cli import app
 
-README = (Path(__file__).parent.parent / "README.md").read_text()
+ROOT = Path(__file__).parent.parent
+README = (ROOT / "README.md").read_text()
 
 
 def commands(group, prefix: str = "umat-al"):
@@ -67,3 +70,50 @@ def test_the_cli_lists_presets_without_importing_torch():
     code = "import sys, umat_al.cli; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() \
         == "False"
+
+
+#: What a reader of the docs cannot use: the numbered work periods they were written in ("session
+#: 8", "sessions 10–11", "session 11's slow spell"), numbers of issues in a tracker outside the
+#: repository ("issue 8"), and absolute paths of the machine they were written on ("/work/exp").
+NOTEBOOK = re.compile(r"\bsessions?[ -]\d+|\bissues? #?\d+|slow spell|(?<![\w.~-])/(?:work|tmp|home|root|Users)/",
+                      re.IGNORECASE)
+
+#: Files that may still hold such references because someone is rewriting them right now. Each is an
+#: expected failure, strict: once the file is clean its test fails, and it comes off this list.
+BEING_REWRITTEN = {
+    "docs/learning.md": "being rewritten (the recipe, the learning curve, the targets)",
+    "README.md": "being edited (its set-up and demo paragraphs, its 'Measured' section)",
+}
+
+PROSE = sorted(p.relative_to(ROOT).as_posix() for p in [*(ROOT / "docs").glob("*.md"), ROOT / "README.md",
+                                                         ROOT / "CHANGELOG.md"] if p.exists())
+
+
+def notebook_lines(name: str) -> list[str]:
+    """`name:LINE: text` for each line of a file that speaks of work periods, issues or machine paths."""
+    text = (ROOT / name).read_text()
+    return [f"{name}:{i}: {line.strip()}" for i, line in enumerate(text.splitlines(), 1) if NOTEBOOK.search(line)]
+
+
+def test_the_docs_are_all_checked():
+    assert "README.md" in PROSE and "docs/learning.md" in PROSE and len(PROSE) >= 8
+    assert set(BEING_REWRITTEN) <= set(PROSE), "BEING_REWRITTEN names a file that is not there"
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=BEING_REWRITTEN[n])) if n in BEING_REWRITTEN else n
+    for n in PROSE])
+def test_docs_speak_of_the_product_as_it_is(name):
+    found = notebook_lines(name)
+    assert not found, "work periods, issue numbers or machine paths:\n" + "\n".join(found)
+
+
+@pytest.mark.parametrize("line,bad", [
+    ("when session 11 stopped", True), ("Sessions 10–11", True), ("the session-4 demo", True),
+    ("what was tried for issue 8's targets", True), ("Issue #12", True), ("in session 11's slow spell", True),
+    ("`/work/exp/run60.sh`", True), ("under /tmp/x", True), ("(/home/me/lib)", True),
+    ("a read-only PostgreSQL session", False), ("the issue's goal", False), ("bench/results/tmp/x", False),
+    ("`/srv/umat-al/lab.db`", False), ("~/work/lib", False), ("`OUT/quality.json`", False),
+])
+def test_what_counts_as_a_notebook_reference(line, bad):
+    assert bool(NOTEBOOK.search(line)) is bad
