@@ -198,7 +198,7 @@ def _summary(d: dict) -> str:
         return f"{head}: not evaluated yet (state: {state})."
     test = m.get("test", {})
     parts = [trained_on(m.get("n_train"), m.get("n_validation"), r["budget"],
-                        chose=m.get("chose_checkpoint", True))]
+                        chose=m["chose_checkpoint"])]
     n_test = len(m.get("per_material", []))
     lb = f"L_BRDF on {n_test} test materials {fmt(test.get('l_brdf'))}"
     if d["previous"] is not None:
@@ -266,6 +266,7 @@ def round_report_data(cat: Catalog, round_id: int) -> dict[str, Any]:
                       "rounds_in_campaign": len(camp.rounds)},
             "counts": _counts(s, camp),
             "metrics": {"n_train": metrics.get("n_train"), "n_validation": metrics.get("n_validation"),
+                        "chose_checkpoint": metrics.get("chose_checkpoint", True),  # rounds before: chose
                         "test": dict(metrics.get("test") or {}),
                         "per_material": list(metrics.get("per_material") or []),
                         "sparsification": metrics.get("sparsification")} if metrics else None,

@@ -251,6 +251,17 @@ def test_trained_on_says_what_the_carve_out_was_for():
     assert trained_on(51, 0) == "trained on 51 measured materials"
 
 
+def test_a_round_that_kept_its_last_step_says_the_carve_out_only_calibrated(lab):
+    """The default recipe keeps the last step's model: the summary must not say it chose one."""
+    cat, ids = lab
+    with cat.transaction(actor="test") as tx:
+        rnd = tx.session.get(Round, ids["lab1"])
+        rnd.metrics = {**rnd.metrics, "chose_checkpoint": False}
+    _, data = _write(cat, ids["lab1"])
+    assert "(4 fitted, 2 held out to calibrate σ_BRDF)" in data["summary"], data["summary"]
+    assert "choose the checkpoint" not in data["summary"]
+
+
 def test_summary_says_what_happened(written):
     cat, ids, _ = written
     html, data = _read(written, "lab1")
