@@ -257,9 +257,10 @@ def test_a_round_that_kept_its_last_step_says_the_carve_out_only_calibrated(lab)
     with cat.transaction(actor="test") as tx:
         rnd = tx.session.get(Round, ids["lab1"])
         rnd.metrics = {**rnd.metrics, "chose_checkpoint": False}
-    _, data = _write(cat, ids["lab1"])
+    html, data = _write(cat, ids["lab1"])
     assert "(4 fitted, 2 held out to calibrate σ_BRDF)" in data["summary"], data["summary"]
     assert "choose the checkpoint" not in data["summary"]
+    assert "the other 2 held out to calibrate σ_BRDF." in html and "choose its checkpoint" not in html
 
 
 def test_summary_says_what_happened(written):
@@ -276,7 +277,7 @@ def test_summary_says_what_happened(written):
     assert "picked 6 for measurement (to reach 100%)" in summary
     assert summary in html
     assert ("the model was trained on 6 measured pool materials: fitted on 4, the other 2 held out to choose its "
-            "checkpoint.") in " ".join(html.split())
+            "checkpoint and calibrate σ_BRDF.") in " ".join(html.split())
 
 
 def test_writing_twice_gives_the_same_files(written):
