@@ -82,7 +82,6 @@ NOTEBOOK = re.compile(r"\bsessions?[ -]\d+|\bissues? #?\d+|slow spell|(?<![\w.~-
 #: expected failure, strict: once the file is clean its test fails, and it comes off this list.
 BEING_REWRITTEN = {
     "docs/learning.md": "being rewritten (the recipe, the learning curve, the targets)",
-    "README.md": "being edited (its set-up and demo paragraphs, its 'Measured' section)",
 }
 
 PROSE = sorted(p.relative_to(ROOT).as_posix() for p in [*(ROOT / "docs").glob("*.md"), ROOT / "README.md",
