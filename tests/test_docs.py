@@ -80,9 +80,7 @@ NOTEBOOK = re.compile(r"\bsessions?[ -]\d+|\bissues? #?\d+|slow spell|(?<![\w.~-
 
 #: Files that may still hold such references because someone is rewriting them right now. Each is an
 #: expected failure, strict: once the file is clean its test fails, and it comes off this list.
-BEING_REWRITTEN = {
-    "docs/learning.md": "being rewritten (the recipe, the learning curve, the targets)",
-}
+BEING_REWRITTEN: dict[str, str] = {}
 
 PROSE = sorted(p.relative_to(ROOT).as_posix() for p in [*(ROOT / "docs").glob("*.md"), ROOT / "README.md",
                                                          ROOT / "CHANGELOG.md"] if p.exists())
