@@ -26,6 +26,7 @@ from pipelines.experiment_sync import campaign_entry
 from pipelines.formatting import fmt
 from pipelines.provenance import code_digest, library_hash, numbers_modules
 from umat_al.cli import app
+from test_experiment import _sets
 
 pytestmark = pytest.mark.slow  # trains models: `./run test -m "not slow"` leaves it out
 
@@ -36,15 +37,6 @@ FAST = {"samples": 2, "tile": 64, "overlap": 8, "score_batch": 8, "thumb_side": 
 TEST_FAMILIES = ("crepe", "jersey", "leather", "satin")
 CAMPAIGNS = ("tiny-sigma_brdf", "tiny-random")
 
-
-def _sets(options: dict) -> list[str]:
-    out = []
-    for key, value in options.items():
-        if isinstance(value, dict):
-            out += [a for k, v in value.items() for a in ("--set", f"{key}.{k}={json.dumps(v)}")]
-        else:
-            out += ["--set", f"{key}={json.dumps(value)}"]
-    return out
 
 
 def _start(folder: Path) -> Path:
