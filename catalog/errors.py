@@ -23,6 +23,14 @@ class UnknownFamily(CatalogError):
     """A family name that is not in the catalog."""
 
 
+class UnknownMaterial(CatalogError):
+    """A material code that is not in the catalog."""
+
+
+class MaterialInUse(CatalogConflict):
+    """An edit of a material that would change what a round that used it means (catalog.material_edits)."""
+
+
 class StoreCorrupt(CatalogError):
     """A stored file is missing or its bytes do not match its sha256 name."""
 

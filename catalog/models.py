@@ -93,7 +93,7 @@ class Family(Base):
 
 
 class Material(Base):
-    """A swatch, known by the lab's code; its split is fixed once it is assigned."""
+    """A swatch, known by the lab's code; its split is fixed once it is assigned; retired, not deleted."""
 
     __tablename__ = "materials"
     __table_args__ = (CheckConstraint(_one_of("split", SPLITS), name="split"),)
@@ -104,6 +104,10 @@ class Material(Base):
     split: Mapped[str] = mapped_column(String(8), default="pool")
     notes: Mapped[str] = mapped_column(Text, default="")
     created_at: Mapped[datetime] = _created()
+    # Set once by `umat-al material retire` (catalog.material_edits): the material leaves every
+    # campaign's pool from the next round on; the rows of the rounds that used it stay.
+    retired_at: Mapped[datetime | None] = mapped_column(UtcDateTime())
+    retired_reason: Mapped[str | None] = mapped_column(Text)
 
     family: Mapped[Family] = relationship(back_populates="materials")
     scans: Mapped[list[Scan]] = relationship(back_populates="material", order_by="Scan.id")

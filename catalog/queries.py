@@ -19,6 +19,7 @@ class MaterialRow:
     split: str
     scans: int
     labeled: bool
+    retired: bool = False  # `umat-al material retire`: out of every campaign's pool from its next round
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -35,7 +36,8 @@ def materials(session: Session, *, family: str | None = None, labeled: bool | No
         known = ", ".join(session.scalars(select(Family.name).order_by(Family.name)))
         raise UnknownFamily(f"unknown family {family!r} (known: {known})")
     n_scans = select(func.count(Scan.id)).where(Scan.material_id == Material.id).scalar_subquery()
-    q = (select(Material.code, Family.name, Family.group, Material.split, n_scans, _labeled())
+    q = (select(Material.code, Family.name, Family.group, Material.split, n_scans, _labeled(),
+                Material.retired_at.is_not(None))
          .join(Family, Material.family_id == Family.id).order_by(Material.code))
     if family is not None:
         q = q.where(Family.name == family)
@@ -43,7 +45,7 @@ def materials(session: Session, *, family: str | None = None, labeled: bool | No
         q = q.where(Material.split == split)
     if labeled is not None:
         q = q.where(_labeled() if labeled else ~_labeled())
-    return [MaterialRow(c, f, g, sp, int(n), bool(lab)) for c, f, g, sp, n, lab in session.execute(q)]
+    return [MaterialRow(c, f, g, sp, int(n), bool(lab), bool(ret)) for c, f, g, sp, n, lab, ret in session.execute(q)]
 
 
 @dataclass(frozen=True)

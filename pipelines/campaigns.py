@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from dataclasses import dataclass, field
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -179,6 +180,7 @@ class Pool:
     labeled: set[int] = field(default_factory=set)
     requested: set[int] = field(default_factory=set)   # asked for, not yet measured
     skipped: set[int] = field(default_factory=set)
+    retired: set[int] = field(default_factory=set)     # retired while the current round ran: never picked
 
     @property
     def size(self) -> int:
@@ -189,8 +191,8 @@ class Pool:
         return set(self.family) - self.labeled
 
     def candidates(self) -> set[int]:
-        """What may still be picked: unlabelled, not waiting, not skipped by this campaign."""
-        return self.unlabeled - self.requested - self.skipped
+        """What may still be picked: unlabelled, not waiting, not skipped by this campaign, not retired."""
+        return self.unlabeled - self.requested - self.skipped - self.retired
 
     def labeled_by_family(self) -> dict[str, int]:
         out: dict[str, int] = defaultdict(int)
@@ -199,13 +201,25 @@ class Pool:
         return dict(out)
 
 
+def _in_round(retired_at: datetime | None, since: datetime | None) -> bool:
+    """Whether a material retired at `retired_at` is still in the pool of a round begun at `since`."""
+    return retired_at is None or (since is not None and retired_at > since)
+
+
 def pool(session: Session, camp: Campaign) -> Pool:
-    """The campaign's pool now (materials of the test split are never in it)."""
-    rows = session.execute(select(Material.id, Material.code, Family.name)
-                           .join(Family, Material.family_id == Family.id)
-                           .where(Material.split == "pool",
-                                  Material.id.in_(select(Scan.material_id)))).all()
-    p = Pool(family={mid: fam for mid, _, fam in rows}, code={mid: code for mid, code, _ in rows})
+    """The campaign's pool now (materials of the test split are never in it).
+
+    A retired material leaves it from the next round on: the round in progress when it was retired
+    keeps it (its budget and records stay as they were), but never picks it."""
+    rnd = current_round(session, camp)
+    since = rnd.started_at if rnd is not None else None
+    rows = [row for row in session.execute(
+        select(Material.id, Material.code, Family.name, Material.retired_at)
+        .join(Family, Material.family_id == Family.id)
+        .where(Material.split == "pool", Material.id.in_(select(Scan.material_id)))).all()
+        if _in_round(row[3], since)]
+    p = Pool(family={mid: fam for mid, _, fam, _ in rows}, code={mid: code for mid, code, _, _ in rows},
+             retired={mid for mid, _, _, at in rows if at is not None})
     measured = set(session.scalars(select(Measurement.material_id).where(
         Measurement.material_id.in_(list(p.family)))))
     sels = session.execute(select(Selection.material_id, Selection.status)

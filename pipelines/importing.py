@@ -29,7 +29,7 @@ from catalog.errors import StoreWriteFailed
 from catalog.models import Campaign, Family, Material, Measurement, Selection
 from catalog.models import Scan as ScanRow
 from catalog.names import name_problem
-from catalog.splits import assign_splits
+from catalog.splits import SplitRule, assign_splits, record_rule
 from catalog.store import sha256_file
 from pipelines.map_columns import measurement_columns, measurement_hashes
 from umat_al import io
@@ -203,8 +203,11 @@ def _check_duplicates(items: list[_Item], rejected: list) -> list[_Item]:
 
 def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None = None,
                  manifest: Path | None = None, device: str | None = None, actor: str = "cli",
-                 progress: Progress | None = None) -> ImportSummary:
-    """Import scans; with `family` the code is each file's stem, with `manifest` its rows."""
+                 progress: Progress | None = None, split_rule: SplitRule | None = None) -> ImportSummary:
+    """Import scans; with `family` the code is each file's stem, with `manifest` its rows.
+
+    `split_rule` (catalog.splits) is recorded as the catalog's in the same transaction, and the
+    new materials are split by it; without one, by the rule recorded before."""
     if (family is None) == (manifest is None):
         raise UmatError("give either --family F (codes are the file names) or --manifest CSV")
     rejected: list[tuple[str, str]] = []
@@ -251,12 +254,12 @@ def import_scans(cat: Catalog, paths: Sequence[Path] = (), *, family: str | None
     if rejected:
         raise ImportRejected("scans", rejected)
     try:
-        return _store_scans(cat, checked, device=device, actor=actor)
+        return _store_scans(cat, checked, device=device, actor=actor, split_rule=split_rule)
     except IntegrityError:
         # Another import added some of these between our check and our commit (on PostgreSQL its
         # rows were not committed yet when we read; on SQLite the transaction waits for it):
         # nothing was stored; check again, and they are "already present" now.
-        return _store_scans(cat, checked, device=device, actor=actor)
+        return _store_scans(cat, checked, device=device, actor=actor, split_rule=split_rule)
 
 
 def _check_scan_size(scan: io.Scan) -> None:
@@ -268,7 +271,7 @@ def _check_scan_size(scan: io.Scan) -> None:
 
 
 def _store_scans(cat: Catalog, checked: list[tuple[_Item, io.Scan, str]], *, device: str | None,
-                 actor: str) -> ImportSummary:
+                 actor: str, split_rule: SplitRule | None = None) -> ImportSummary:
     """Add the checked scans in one transaction, checked again against the catalog as it is now:
     scans another import added meanwhile are "already present", conflicting ones rejected."""
     summary = ImportSummary("scans")
@@ -306,6 +309,9 @@ def _store_scans(cat: Catalog, checked: list[tuple[_Item, io.Scan, str]], *, dev
         if conflicts:
             raise ImportRejected("scans", conflicts)
         s.flush()
+        if split_rule is not None:
+            record_rule(s, split_rule)
+            tx.event("split.rule", "catalog", share=split_rule.share, minimum=split_rule.minimum)
         if new_materials:
             assign_splits(s, new_materials)
     return summary

@@ -72,8 +72,10 @@ class Step:
 
 
 def test_split(cat: Catalog, s, folder: Path) -> tuple[set[int], list[tuple[str, str, Path, Path]]]:
-    """(ids of the test materials with a scan, (code, family, scan, maps) of those measured), linked in `folder`."""
-    ids = set(s.scalars(select(Material.id).where(Material.split == "test", Material.id.in_(select(Scan.material_id)))))
+    """(ids of the test materials with a scan, not retired; (code, family, scan, maps) of those measured),
+    linked in `folder`."""
+    ids = set(s.scalars(select(Material.id).where(Material.split == "test", Material.retired_at.is_(None),
+                                                  Material.id.in_(select(Scan.material_id)))))
     return ids, [(m.code, fam, link_scan(cat, sc, m.code, folder), link_measurement(cat, me, m.code, folder))
                  for m, fam, sc, me in _rows(s, ids) if me is not None]
 

@@ -58,7 +58,8 @@ def trivial_warning(test: dict[str, Any], *, who: str = "the model") -> str | No
             f"and specular) on {skills}; its σ_BRDF and picks rest on a model that has not learned")
 
 
-#: A family's first test material comes at this many materials (catalog.splits: round(10% of n), half to even).
+#: A family's first test material comes at this many materials by the default split rule (catalog.splits:
+#: round(10% of n), half to even; a lab may choose another, `umat-al split rule`).
 FIRST_TEST_AT = 6
 
 
@@ -67,7 +68,8 @@ def untested_warning(n_test: int, *, who: str = "the round") -> str | None:
     if n_test:
         return None
     return (f"warning: {who} was evaluated on 0 test materials: no measured material is in the test split "
-            f"(a family gets its first at {FIRST_TEST_AT} materials; import the test materials' measurements), "
+            f"(by the default split rule a family gets its first at {FIRST_TEST_AT} materials, `umat-al split "
+            f"show`; import the test materials' measurements), "
             f"so no metric says how good its model is")
 
 

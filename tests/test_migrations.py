@@ -16,7 +16,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Column, Integer, MetaData, inspect, select, text
+from sqlalchemy import Column, Integer, MetaData, insert, inspect, select, text
 from sqlalchemy.orm import Session
 
 from catalog.db import (MIGRATIONS, _check_schema, alembic_config, init_catalog, make_engine,
@@ -228,7 +228,8 @@ def test_a_0001_catalog_upgrades_keeping_its_rows_and_records_its_folders(db_url
     engine = make_engine(db_url)
     with Session(engine) as s, s.begin():
         family = s.scalar(select(Family).where(Family.name == "satin"))
-        s.add(Material(code="S0001", family=family, split="test"))
+        # Core, naming 0001's columns only: the model holds columns later revisions add
+        s.execute(insert(Material.__table__).values(code="S0001", family_id=family.id, split="test"))
     engine.dispose()
     with pytest.raises(UnknownRevision, match=rf"0001, behind this UMat-AL's {HEAD}; run `umat-al init`"):
         open_catalog(db_url)
@@ -242,6 +243,26 @@ def test_a_0001_catalog_upgrades_keeping_its_rows_and_records_its_folders(db_url
     with cat.session() as s:
         assert s.execute(select(Material.code, Material.split)).all() == [("S0001", "test")]
     cat.close()
+
+
+def test_a_0003_catalog_upgrades_to_materials_in_use(db_url):
+    """0004 adds when and why a material was retired; the materials already there are in use."""
+    upgrade(db_url, revision="0003")
+    engine = make_engine(db_url)
+    with Session(engine) as s, s.begin():
+        family = s.scalar(select(Family).where(Family.name == "satin"))
+        s.execute(insert(Material.__table__).values(code="S0001", family_id=family.id, split="pool"))
+    engine.dispose()
+    init_catalog(db_url).close()
+    with open_catalog(db_url) as cat, cat.session() as s:
+        assert cat.revision() == HEAD
+        assert s.execute(select(Material.code, Material.retired_at, Material.retired_reason)).all() == \
+            [("S0001", None, None)]
+    engine = make_engine(db_url)
+    with engine.begin() as conn:
+        command.downgrade(alembic_config(conn), "0003")
+        assert "retired_at" not in {c["name"] for c in inspect(conn).get_columns("materials")}
+    engine.dispose()
 
 
 def test_a_catalog_that_records_no_folders_uses_the_defaults(db_url, tmp_path, monkeypatch):

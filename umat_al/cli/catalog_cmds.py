@@ -12,6 +12,7 @@ from rich.table import Table
 
 from umat_al.cli import app
 from umat_al.cli._common import DbOption, JsonOption, StoreOption, console, err_console, user_errors
+from umat_al.cli.split_cmds import TestMinOption, TestShareOption, print_split, split_summary
 
 imports = typer.Typer(help="Import scans and measured map stacks into the catalog.", no_args_is_help=True)
 families = typer.Typer(help="List or add material families.", no_args_is_help=True)
@@ -53,8 +54,8 @@ def _progress(total: int, what: str) -> Progress:
                     TimeRemainingColumn(), console=err_console, transient=True, disable=total < 20)
 
 
-def _print_summary(summary, as_json: bool) -> None:
-    d = summary.as_dict()
+def _print_summary(summary, as_json: bool, **extra) -> None:
+    d = {**summary.as_dict(), **extra}
     if as_json:
         console.print_json(json.dumps(d))
         return
@@ -82,14 +83,21 @@ def import_scans(paths: Paths = None,
                  manifest: Manifest = None,
                  device: Annotated[Optional[str], typer.Option(
                      "--device", help="'auto' records the connected USB scanner; or any text.")] = None,
+                 test_share: TestShareOption = None, test_min: TestMinOption = None,
                  db: DbOption = None, store: StoreOption = None, as_json: JsonOption = False) -> None:
-    """Import flatbed scans (TIFF/PNG/JPEG/EXR); all of them or none.
+    """Import flatbed scans (TIFF/PNG/JPEG/EXR); all of them or none.  New materials are split by the
+    catalog's rule (--test-share, --test-min: recorded as the rule from now on); the test
+    materials each family has are printed, and the families with none are named.
 
-    Example: umat-al import scans scans/*.tif --family satin --device auto
+    Example: umat-al import scans scans/*.tif --family satin --device auto --test-min 1
     """
     from catalog.db import open_catalog
+    from catalog.splits import check_rule, read_rule
     from pipelines.importing import import_scans as run
 
+    rule = None
+    if test_share is not None or test_min is not None:
+        check_rule(test_share, test_min)  # the values themselves, before any file is read
     if device == "auto":
         from umat_al.scanner import detect_device
 
@@ -99,11 +107,18 @@ def import_scans(paths: Paths = None,
 
             raise ScannerError("--device auto: no USB scanner is connected (see `umat-al scanner list`); "
                                "pass --device 'NAME' to record one by hand")
-    with open_catalog(db, store) as cat, _progress(_count(paths, manifest), "scans") as bar:
-        task = bar.add_task("", total=_count(paths, manifest) or None)
-        summary = run(cat, paths or [], family=family, manifest=manifest, device=device,
-                      progress=lambda k: bar.advance(task, k))
-    _print_summary(summary, as_json)
+    with open_catalog(db, store) as cat:
+        if test_share is not None or test_min is not None:
+            with cat.session() as s:
+                rule = check_rule(test_share, test_min, read_rule(s))
+        with _progress(_count(paths, manifest), "scans") as bar:
+            task = bar.add_task("", total=_count(paths, manifest) or None)
+            summary = run(cat, paths or [], family=family, manifest=manifest, device=device,
+                          progress=lambda k: bar.advance(task, k), split_rule=rule)
+        with cat.session() as s:
+            split = split_summary(s)
+    _print_summary(summary, as_json, test_split=split)
+    print_split(split, counts=not as_json)
 
 
 @imports.command("measurements")
@@ -148,9 +163,9 @@ def materials(family: Annotated[Optional[str], typer.Option("--family")] = None,
     if as_json:
         console.print_json(json.dumps([r.as_dict() for r in rows]))
         return
-    table = Table("code", "family", "split", "scans", "labeled", title=f"{len(rows)} materials")
+    table = Table("code", "family", "split", "scans", "labeled", "retired", title=f"{len(rows)} materials")
     for r in rows:
-        table.add_row(r.code, r.family, r.split, str(r.scans), "yes" if r.labeled else "")
+        table.add_row(r.code, r.family, r.split, str(r.scans), "yes" if r.labeled else "", "yes" if r.retired else "")
     console.print(table)
 
 

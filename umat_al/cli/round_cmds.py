@@ -18,6 +18,7 @@ from umat_al.cli import app
 from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
                                  listed, user_errors, writes_into)
 from umat_al.cli._console import TextConsole, labelled
+from umat_al.cli.split_cmds import print_split, split_summary
 from umat_al.strategies import STRATEGIES
 
 campaigns = typer.Typer(help="Create and list active-learning campaigns.", no_args_is_help=True)
@@ -97,13 +98,15 @@ def campaign_create(
                         seed=seed, warm_start=warm_start, labels=labels, settings=settings)
         with cat.session() as s:
             info = describe(s, get_campaign(s, name))
+            split = split_summary(s)
     if as_json:
-        console.print_json(json.dumps(info.as_dict()))
-        return
-    _say(f"campaign {info.name}: {info.strategy}, budgets {','.join(f'{b:g}' for b in info.budgets)}%, "
-                  f"{info.preset} × {info.steps} steps, seed {info.seed}"
-                  f"{', warm start' if info.warm_start else ''}; pool {info.pool}, {info.labeled} labelled; "
-                  f"{info.stop_rule}. Next: `umat-al round run --campaign {info.name}`")
+        console.print_json(json.dumps({**info.as_dict(), "test_split": split}))
+    else:
+        _say(f"campaign {info.name}: {info.strategy}, budgets {','.join(f'{b:g}' for b in info.budgets)}%, "
+             f"{info.preset} × {info.steps} steps, seed {info.seed}"
+             f"{', warm start' if info.warm_start else ''}; pool {info.pool}, {info.labeled} labelled; "
+             f"{info.stop_rule}. Next: `umat-al round run --campaign {info.name}`")
+    print_split(split, counts=not as_json)
 
 
 def _with_options(settings: dict, **options: float | None) -> dict:
