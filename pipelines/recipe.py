@@ -47,9 +47,9 @@ DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "o
 #: in roughness and specular: the demo's artifact rate went 0.46 → 0.93 (docs/learning.md).
 AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32, "maps_tile": 0, "maps_overlap": 0}
 #: How rounds train unless Campaign.settings["train"] says otherwise (umat_al.train.TrainConfig):
-#: a model that learns within a round on a CPU.  The per-map L1 terms with the normals' weighted 3
-#: (the plain U-Net anchor's one L1 over the five channels gives the normals 3 of 5) and the
-#: rendered L_BRDF at 0.5 (`umat_al.losses.render_loss`, what the maps are judged by, on 10 of
+#: a model that learns within a round on a CPU.  The per-map L1 terms with the normals' weighted 5
+#: (the plain U-Net anchor's one L1 over the five channels gives the normals 3 of 5; 5 measured
+#: 0.64° better than 3 over three seeds at 20%) and the rendered L_BRDF at 0.5 (`umat_al.losses.render_loss`, what the maps are judged by, on 10 of
 #: its 50 light-view pairs drawn afresh each step: all 50 double a step's cost), AdamW at 2e-3 on a
 #: cosine schedule to 0, batches of 16 crops of 64², and the last step's model: choosing the
 #: checkpoint on a handful of validation materials cost the normals (docs/learning.md, "Matching
@@ -61,7 +61,7 @@ AT_CREATION: dict[str, Any] = {"tile": 256, "overlap": 32, "maps_tile": 0, "maps
 #: they did not make the maps better (docs/learning.md), so they are off.
 ROUND_TRAIN: dict[str, Any] = {"lr_g": 2e-3, "lr_d": 2e-4, "betas": (0.9, 0.999), "batch": 16, "patch": 64,
                                "schedule": "cosine", "warmup_steps": 20, "l1_warmup": 1.0, "d_every": 5,
-                               "losses": {"normals": 3.0, "render": 0.5, "render_pairs": 10, "d_batch": 8},
+                               "losses": {"normals": 5.0, "render": 0.5, "render_pairs": 10, "d_batch": 8},
                                "select_best": False, "select_from": 0.5, "cutmix_warmup": 100,
                                "augment_config": {"scale": (1.0, 1.0), "rot90": False, "vflip": 0.0, "hue": 0.0,
                                                   "saturation": 0.0, "value": 0.0, "noise": 0.0, "blur_prob": 0.0,
