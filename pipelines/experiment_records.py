@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from catalog.names import safe_child
+from catalog.store import sha256_file
 from pipelines.formatting import dump_json
 from umat_al.errors import UmatError
 from umat_al.io import atomic, atomic_bytes
@@ -58,14 +59,6 @@ class BadRecords(UmatError):
 def default_root(name: str) -> Path:
     """Where an experiment's records go unless --records says: experiments/NAME under the working folder."""
     return Path("experiments") / name
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _read_json(path: Path) -> Any:

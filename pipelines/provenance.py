@@ -26,6 +26,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+from catalog.store import sha256_file
 from umat_al.errors import BadManifest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,14 +120,6 @@ def code_differences(recorded: dict[str, str], now: dict[str, str]) -> list[str]
 
 # --- the library -----------------------------------------------------------------------------------
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def library_files(library: Path) -> list[str]:
     """The manifest and every scan and map file it lists, relative to the library, sorted."""
     manifest = library / "manifest.csv"
@@ -148,7 +141,7 @@ def library_hash(library: Path) -> str:
         path = library / rel
         if not path.is_file():
             raise BadManifest(f"{library / 'manifest.csv'}: lists {rel}, which is missing from {library}")
-        lines.append(f"{rel}\t{_sha256(path)}")
+        lines.append(f"{rel}\t{sha256_file(path)}")
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 
