@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/learning_curve.py --library LIB [--fractions 10,20,40,60,80,100]
         [--seeds 0,1,2] [--preset tiny] [--steps 1500] [--out learning-curve] [--threads 1]
-        [--set train.l1_warmup=1.0 ...]
+        [--warm] [--set train.l1_warmup=1.0 ...]
 
 The library's test split is the catalog's (`catalog.splits`: ~10% per family, the same seeded
 hash), the rest is the pool.  For every share of the pool and seed, a family-stratified random
@@ -11,7 +11,10 @@ campaign's round trains it (`pipelines.recipe.round_training`: the validation ca
 epoch budget within [min_steps, --steps], the recipe of `pipelines.recipe.ROUND_TRAIN`) and
 evaluated on the test split beside the trivial predictor; `--set` changes campaign settings as
 `umat-al campaign create --set` does (e.g. `train.l1_warmup=0.8` to add the sharpening phase),
-and the results of other settings go to their own folder.  Each run's metrics are written to
+and the results of other settings go to their own folder.  `--warm` trains each share after the
+first from the previous share's model of the seed (the subsets nest: the stratified pick is greedy)
+with a warm-started round's budget (`warm_epochs` passes over the materials added), as a campaign
+made with `--warm-start` trains its rounds.  Each run's metrics are written to
 OUT/LIBNAME[-SETTINGS]/F-seedS.json as soon as it ends and its model stays beside it in F-seedS/,
 so a killed bench carries on where it stopped when run again.  A row records the settings `umat-al
 synth` made the library with, the round recipe it trained with and the commit it ran at; a row of
@@ -105,9 +108,10 @@ def measure(camp: Campaign, model, test, measured, val, seed: int) -> tuple[dict
                                "calibration_why_not": cal["why_not"]}
 
 
-def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
+def run_one(pool, test, share: float, seed: int, args, out: Path, warm: float | None = None) -> dict:
     """Train and evaluate one (share, seed); reuse its result file when it exists (adding the
-    calibration's coverage to one written before the bench measured it)."""
+    calibration's coverage to one written before the bench measured it).  `warm`: the share whose
+    model (of the same seed, in `out`) this one starts from, as a warm-started round does."""
     result, run = out / f"{share:g}-seed{seed}.json", out / f"{share:g}-seed{seed}"
     camp = Campaign(name="learning-curve", preset=args.preset, steps=args.steps, seed=seed,
                     settings={"samples": args.samples, **AT_CREATION, **args.settings})
@@ -117,9 +121,10 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
         if row.get("library", args.made) != args.made:
             raise SystemExit(f"{result}: measured on another library ({row['library']}) than {args.library} "
                              f"({args.made}); give another --out")
-        recorded = {key: row[key] for key in ("preset", "max_steps", "settings", "subset", "recipe") if key in row}
+        recorded = {key: row.get(key) for key in ("preset", "max_steps", "settings", "subset", "recipe", "warm_from")
+                    if key in row or key == "warm_from"}
         asked = {"preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset,
-                 "recipe": recipe(args.settings)}
+                 "recipe": recipe(args.settings), "warm_from": warm}
         if any(json.dumps(value, sort_keys=True) != json.dumps(asked[key], sort_keys=True)
                for key, value in recorded.items()):
             raise SystemExit(f"{result}: trained with {json.dumps(recorded, sort_keys=True)}, not "
@@ -131,9 +136,14 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
             row.update(calibration)
             checkpoint.write_json_atomic(result, row)
         return row
-    fit, val, config = round_training(camp, measured)
+    start = out / f"{warm:g}-seed{seed}" if warm is not None else None
+    if start is not None and not start.is_dir():
+        raise SystemExit(f"{start}: the {warm:g}% model a warm-started {share:g}% row starts from is not there "
+                         f"(its row was trained elsewhere); run the shares from {warm:g}% in this folder")
+    fit, val, config = round_training(camp, measured, warm_from=None if start is None else
+                                      set(json.loads((start / checkpoint.HELDOUT).read_text())["train"]))
     t0 = time.perf_counter()
-    trained = train(fit, run, config, val_pairs=val, resume=True, progress=False)
+    trained = train(fit, run, config, val_pairs=val, resume=True, progress=False, init_weights=start)
     train_s = time.perf_counter() - t0
     metrics, calibration = measure(camp, checkpoint.load_generator(trained.run_dir), test, measured, val, seed)
     row = {"share": share, "seed": seed, "n_measured": len(measured), "n_fit": len(fit), "n_val": len(val),
@@ -141,7 +151,8 @@ def run_one(pool, test, share: float, seed: int, args, out: Path) -> dict:
            "steps": config.steps, "steps_done": trained.step, "best_step": (trained.best or {}).get("step"),
            "train_s": round(train_s, 1), "threads": torch.get_num_threads(), "library": args.made, "code": args.code,
            "preset": args.preset, "max_steps": args.steps, "settings": args.settings, "subset": args.subset,
-           "recipe": recipe(args.settings), **{k: metrics.get(k) for k in REPORTED}, **calibration}
+           "recipe": recipe(args.settings), "warm_from": warm, **{k: metrics.get(k) for k in REPORTED},
+           **calibration}
     checkpoint.write_json_atomic(result, row)
     return row
 
@@ -219,6 +230,9 @@ def main() -> None:
     ap.add_argument("--subset", choices=("stratified", "anchor"), default="stratified",
                     help="the cold start's stratified pick (default) or the plain U-Net anchor's own subset")
     ap.add_argument("--name", help="the results' folder is LIBNAME-NAME (default: LIBNAME and the settings)")
+    ap.add_argument("--warm", action="store_true",
+                    help="each share after the first starts from the previous share's model of its seed, with "
+                         "the warm-started round's budget (warm_epochs over the materials added; subsets nest)")
     ap.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
                     help="a campaign setting (val_fraction=0.2, train.l1_warmup=0.8, …)")
     args = ap.parse_args()
@@ -239,9 +253,13 @@ def main() -> None:
     print(f"{args.library}: pool {len(pool)}, test {len(test)}; preset {args.preset}, at most {args.steps} steps, "
           f"{args.threads} thread(s)", flush=True)
     rows = []
+    if args.warm and args.subset != "stratified":
+        raise SystemExit("--warm: the anchor's subsets do not nest; use the stratified subsets")
+    if args.warm and shares != sorted(set(shares)):
+        raise SystemExit(f"--fractions {args.fractions}: a warm-started curve needs increasing shares")
     for seed in seeds:
-        for share in shares:
-            row = run_one(pool, test, share, seed, args, out)
+        for i, share in enumerate(shares):
+            row = run_one(pool, test, share, seed, args, out, warm=shares[i - 1] if args.warm and i else None)
             rows.append(row)
             print(f"  {share:g}% seed {seed}: L_BRDF {fmt(row['l_brdf'])} (trivial {fmt(row['trivial_l_brdf'])}), "
                   f"angular {fmt(row['angular_deg'])}° (trivial {fmt(row['trivial_angular_deg'])}°), "

@@ -171,6 +171,7 @@ def _campaigns(cat: Catalog, config: ExperimentConfig, steps: int, *, log: Log,
                 {**CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: want["settings"][EXPERIMENT_KEY]}
             create_campaign(cat, unit.campaign, strategy=unit.strategy, budgets=config.budgets,
                             preset=config.preset, steps=steps, seed=unit.seed, labels="campaign",
+                            warm_start=bool(entry.get("warm_start")) if entry else config.warm_start,
                             settings=settings, actor="experiment")
             log(f"campaign {unit.campaign}: created ({unit.strategy}, seed {unit.seed})"
                 + (", with its recorded settings" if entry else ""))

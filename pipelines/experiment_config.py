@@ -69,6 +69,7 @@ class ExperimentConfig:
     budgets: list[float] = field(default_factory=lambda: list(DEFAULT_BUDGETS))
     preset: str = DEFAULT_PRESET
     steps: int | None = None
+    warm_start: bool = False       # rounds after a campaign's first start from its previous model
     seed: int = 0
     seeds: list[int] | None = None  # every strategy with each of these seeds (checked); None: [seed]
     name: str | None = None
@@ -148,7 +149,7 @@ def wanted(config: ExperimentConfig, steps: int, seed: int) -> dict[str, Any]:
     """The settings a campaign of this experiment with `seed` has (what a re-run compares)."""
     record = {"name": config.experiment, "seeds": config.seed_list}
     return {"budgets": [float(b) for b in config.budgets], "preset": config.preset, "steps": steps, "seed": seed,
-            "settings": {"labels": "campaign", **CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: record}}
+            "warm_start": config.warm_start, "settings": {"labels": "campaign", **CAMPAIGN_SETTINGS, **config.settings, EXPERIMENT_KEY: record}}
 
 
 def have(camp: Any, want: dict[str, Any]) -> dict[str, Any]:
@@ -161,7 +162,7 @@ def have(camp: Any, want: dict[str, Any]) -> dict[str, Any]:
     for key in AT_CREATION.keys() - want["settings"].keys():  # what its creation recorded unasked: not
         settings.pop(key, None)                              # the experiment's choice (DEFAULTS before)
     return {"budgets": [float(b) for b in camp.budgets], "preset": camp.preset, "steps": camp.steps,
-            "seed": camp.seed, "settings": settings}
+            "seed": camp.seed, "warm_start": bool(getattr(camp, "warm_start", False)), "settings": settings}
 
 
 def extends(old: dict[str, Any], new: dict[str, Any]) -> bool:

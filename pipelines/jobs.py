@@ -152,14 +152,26 @@ def _previous_checkpoint(step: Step, camp: Campaign) -> Checkpoint | None:
                         .order_by(Round.index.desc()).limit(1))
 
 
+def _fitted_codes(step: Step, prev: Checkpoint | None) -> set[str] | None:
+    """The codes the model of Checkpoint `prev` was fitted on (its run's heldout.json), None without one."""
+    if prev is None:
+        return None
+    path = run_folder(step.cat, prev.path) / checkpoint.HELDOUT
+    try:
+        return set(json.loads(path.read_text())["train"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise BadCheckpoint(f"{path}: cannot read the materials the previous round's model was fitted on "
+                            f"({e}); a warm-started round needs them for its budget") from None
+
+
 def train(step: Step) -> str:
     """Train (or resume) the round's model; commit its Checkpoint row."""
     camp, rnd = _load(step)
     folder, run = round_dir(step.cat, camp.name, rnd.index) / "data", model_dir(step.cat, camp.name, rnd.index)
     pairs = _train_set(step, camp, folder)
-    fit, val, config = round_training(camp, pairs)
-    t0 = time.perf_counter()
     prev = _previous_checkpoint(step, camp) if camp.warm_start else None
+    fit, val, config = round_training(camp, pairs, warm_from=_fitted_codes(step, prev))
+    t0 = time.perf_counter()
     if prev is not None and not run.exists():
         step.log(f"round {rnd.index}: warm start from the weights of {run_folder(step.cat, prev.path)}")
     for attempt in (1, 2):
@@ -294,8 +306,40 @@ def evaluate(step: Step) -> str:
 
 # --- scoring -----------------------------------------------------------------------------------
 
+#: The campaign settings a scan's σ depends on besides the model and the seed (`uncertainty`'s).
+SCORE_SETTINGS = ("samples", "tile", "overlap", "map_side", "score_pixels")
+
+
+def _scored_elsewhere(step: Step, camp: Campaign, rnd: Round, scan_ids: list[int]) -> tuple[dict[int, Score], list[str]]:
+    """({scan id: Score}, "CAMPAIGN/round") of `scan_ids` scored by other rounds with the very same
+    model (generator sha256), seed and σ settings: σ is a seeded computation of the model and the
+    scan, so those scores are this round's (siblings of an experiment sharing a model score once)."""
+    with step.cat.session() as s:
+        ck = s.get(Checkpoint, rnd.checkpoint_id) if rnd.checkpoint_id is not None else None
+        if ck is None or not ck.sha256 or not scan_ids:
+            return {}, []
+        mine = (camp.seed, *(setting(camp, k) for k in SCORE_SETTINGS))
+        found: dict[int, Score] = {}
+        sources = []
+        for other, owner in s.execute(select(Round, Campaign).join(Checkpoint, Round.checkpoint_id == Checkpoint.id)
+                                      .join(Campaign, Round.campaign_id == Campaign.id)
+                                      .where(Checkpoint.sha256 == ck.sha256, Round.id != rnd.id)
+                                      .order_by(Round.id)):
+            if (owner.seed, *(setting(owner, k) for k in SCORE_SETTINGS)) != mine:
+                continue
+            rows = [sc for sc in s.scalars(select(Score).where(Score.round_id == other.id,
+                                                               Score.scan_id.in_(scan_ids)))
+                    if sc.scan_id not in found]
+            if rows:
+                found.update((sc.scan_id, sc) for sc in rows)
+                sources.append(f"{owner.name}/{other.index}")
+        s.expunge_all()
+    return found, sources
+
+
 def score(step: Step, *, final: bool) -> str:
-    """σ of every unlabelled pool scan not yet scored for the round, in committed batches."""
+    """σ of every unlabelled pool scan not yet scored for the round, in committed batches (copied
+    from another round with the very same model and σ settings where it has them)."""
     camp, rnd = _load(step)
     folder = round_dir(step.cat, camp.name, rnd.index) / "data"
     with step.cat.session() as s:
@@ -309,6 +353,19 @@ def score(step: Step, *, final: bool) -> str:
         step.lease.fence(tx.session)
         r = tx.session.get(Round, rnd.id)
         r.timings = _timings(r, score_s=(r.timings or {}).get("score_s", 0.0))
+    reused, sources = _scored_elsewhere(step, camp, rnd, [scan_id for scan_id, _, _ in todo])
+    if reused:
+        with step.cat.transaction(actor=step.actor) as tx:
+            step.lease.fence(tx.session)
+            tx.session.add_all(Score(round_id=rnd.id, scan_id=sc.scan_id, sigma_brdf=sc.sigma_brdf,
+                                     sigma_normals=sc.sigma_normals, sigma_rough=sc.sigma_rough,
+                                     sigma_spec=sc.sigma_spec, map_sha256=sc.map_sha256, embedding=sc.embedding)
+                               for sc in reused.values())
+            tx.event("round.scores_reused", f"{camp.name}/{rnd.index}", scores=len(reused), sources=sources)
+        scored += len(reused)
+        todo = [t for t in todo if t[0] not in reused]
+        step.log(f"round {rnd.index}: {len(reused)} scans' scores taken from {', '.join(sources)} "
+                 f"(the same model and σ settings)")
     if todo:
         try:
             model = load_model(step, rnd)

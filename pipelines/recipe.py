@@ -30,9 +30,12 @@ from umat_al.strategies import cold_start_name
 #: `cold_start`: round 0's pick where too few pool materials are measured, "stratified" (seeded
 #: random, stratified by family) or "typiclust" (one typical scan of each of k clusters of the
 #: pool's embeddings by an untrained generator; umat_al.cold_start).
+#: `warm_epochs`: a warm-started round's budget (`umat-al campaign create --warm-start`), passes over
+#: the materials it fits that the previous round's model did not (at least `min_steps`, at most
+#: Campaign.steps; 0: the from-scratch budget).
 DEFAULTS: dict[str, Any] = {"samples": 16, "score_pixels": 4096, "tile": 256, "overlap": 32, "maps_tile": 0,
                             "maps_overlap": 0, "score_batch": 8, "thumb_side": 128, "map_side": 128, "epochs": 300,
-                            "min_steps": 200, "val_fraction": 0.1, "val_min": 4,
+                            "min_steps": 200, "warm_epochs": 150, "val_fraction": 0.1, "val_min": 4,
                             "min_improvement": 0.02, "target_lbrdf": 0.0, "stopping": True,
                             "strategy_params": {}, "cold_start": "stratified",
                             "train": {}}
@@ -107,25 +110,29 @@ def maps_tiles_of(settings: dict[str, Any]) -> tuple[int, int]:
     return merged["maps_tile"] or merged["tile"], merged["maps_overlap"] or merged["overlap"]
 
 
-def round_steps(camp: Campaign, n_fit: int, batch: int) -> int:
+def round_steps(camp: Campaign, n_fit: int, batch: int, *, n_added: int | None = None) -> int:
     """A round's training steps: `epochs` passes over its `n_fit` materials, within
-    [`min_steps`, Campaign.steps]; exactly Campaign.steps where `epochs` is 0."""
+    [`min_steps`, Campaign.steps]; exactly Campaign.steps where `epochs` is 0.  A round that starts
+    from the previous round's model (`n_added`: the materials it fits that that model did not)
+    trains `warm_epochs` passes over those, within the same bounds (`warm_epochs` 0: as from scratch)."""
     epochs = setting(camp, "epochs")
     if not epochs:
         return camp.steps
+    if n_added is not None and setting(camp, "warm_epochs"):
+        epochs, n_fit = setting(camp, "warm_epochs"), n_added
     return max(1, min(camp.steps, max(setting(camp, "min_steps"), math.ceil(epochs * n_fit / batch))))
 
 
-def training_config(camp: Campaign, *, n_fit: int, seed: int | None = None):
+def training_config(camp: Campaign, *, n_fit: int, seed: int | None = None, n_added: int | None = None):
     """The TrainConfig of a round fitting `n_fit` materials (another `seed` retrains one for the
-    noise check)."""
+    noise check; `n_added`: see `round_steps`)."""
     from umat_al.train import TrainConfig
 
     options = {**ROUND_TRAIN, **setting(camp, "train")}
     if not setting(camp, "val_fraction"):
         options["select_best"] = False
     try:
-        steps = round_steps(camp, n_fit, int(options.get("batch", TrainConfig.batch)))
+        steps = round_steps(camp, n_fit, int(options.get("batch", TrainConfig.batch)), n_added=n_added)
         return TrainConfig(**{"preset": camp.preset, "steps": steps, "seed": camp.seed if seed is None else seed,
                               "ckpt_every": min(500, steps), "val_every": max(1, steps // 10), **options})
     except TypeError as e:
@@ -183,6 +190,8 @@ def check_settings(settings: dict[str, Any], *, preset: str) -> None:
     merged = {**DEFAULTS, **settings}
     rules = {"epochs": (merged["epochs"], 0, None, "passes over a round's materials (0: Campaign.steps)"),
              "min_steps": (merged["min_steps"], 1, None, "the fewest steps a round trains"),
+             "warm_epochs": (merged["warm_epochs"], 0, None, "passes over the materials a warm-started round "
+                             "adds (0: the from-scratch budget)"),
              "val_fraction": (merged["val_fraction"], 0, 0.5, "the share of the measured pool held out"),
              "val_min": (merged["val_min"], 0, None, "the fewest validation materials"),
              "min_improvement": (merged["min_improvement"], 0, 1, "the share the test L_BRDF must improve by "
@@ -216,8 +225,10 @@ def check_settings(settings: dict[str, Any], *, preset: str) -> None:
         raise UmatError(f"setting train.generator: {e}") from None
 
 
-def round_training(camp: Campaign, pairs: list, *, seed: int | None = None):
+def round_training(camp: Campaign, pairs: list, *, seed: int | None = None, warm_from: set[str] | None = None):
     """(fit, val, TrainConfig) of a round measuring `pairs` (umat_al.data.Pair): what `train` runs,
-    and what a bench retrains the same way."""
+    and what a bench retrains the same way.  `warm_from`: the codes the model the round starts
+    from was fitted on (its budget counts the fitted materials not among them)."""
     fit, val = validation_split(camp, pairs)
-    return fit, val, training_config(camp, n_fit=len(fit), seed=seed)
+    added = None if warm_from is None else sum(p.code not in warm_from for p in fit)
+    return fit, val, training_config(camp, n_fit=len(fit), seed=seed, n_added=added)

@@ -129,9 +129,14 @@ def upcoming(cat: Catalog, name: str, siblings: list[str] = ()) -> list[Upcoming
     """
     with cat.session() as s:
         camp = s.scalar(select(Campaign).where(Campaign.name == name))
-        if camp is None or camp.warm_start:
+        if camp is None:
             return []
         plan = _planned(s, camp, list(siblings))
+        if camp.warm_start:  # only its first model is trained from scratch, like a sibling's
+            if s.scalar(select(Round.id).where(Round.campaign_id == camp.id, Round.checkpoint_id.is_not(None))
+                        .limit(1)) is not None:
+                return []
+            plan = dict(sorted(plan.items())[:1])
     out = []
     for index, (budget, codes) in sorted(plan.items()):
         codes = _frozen_codes(cat, name, index) or codes
@@ -141,9 +146,10 @@ def upcoming(cat: Catalog, name: str, siblings: list[str] = ()) -> list[Upcoming
 
 
 def _same_recipe(a: Campaign, b: Campaign) -> bool:
-    """Whether two campaigns train their rounds alike (everything but the strategy, no warm start)."""
-    return ((a.preset, a.steps, a.seed, a.settings or {}) == (b.preset, b.steps, b.seed, b.settings or {})
-            and not a.warm_start and not b.warm_start)
+    """Whether two campaigns train their rounds alike (everything but the strategy; warm-started
+    ones only their first model, which `upcoming` alone offers)."""
+    return ((a.preset, a.steps, a.seed, a.warm_start, a.settings or {})
+            == (b.preset, b.steps, b.seed, b.warm_start, b.settings or {}))
 
 
 def sibling_rounds(cat: Catalog, up: Upcoming, siblings: list[str]) -> list[SiblingRound]:

@@ -302,6 +302,25 @@ def test_the_shared_rounds_are_trained_once_per_seed(seeded):
                 assert rounds[0].metrics["test"] == pytest.approx(rounds[1].metrics["test"], nan_ok=True)
 
 
+def test_a_shared_model_scores_the_pool_once(seeded):
+    """Round 1 of a seed is one model (the cold start's): the strategy that comes second takes
+    the first one's scores instead of computing σ again; at 100% nothing is left to score."""
+    from catalog.models import Event, Score
+
+    cat, *_ = seeded
+    with cat.session() as s:
+        events = s.scalars(select(Event).where(Event.kind == "round.scores_reused")).all()
+        assert sorted(e.subject.rsplit("-", 1)[1] for e in events) == ["s0/1", "s1/1"]
+        for seed in (0, 1):
+            scores = []
+            for st in STRATEGIES:
+                r = s.scalar(select(Round).where(Round.campaign_id == _campaign(s, f"tiny-{st}-s{seed}").id,
+                                                 Round.index == 1))
+                scores.append(sorted((sc.scan_id, sc.sigma_brdf, sc.map_sha256)
+                                     for sc in s.scalars(select(Score).where(Score.round_id == r.id))))
+            assert scores[0] == scores[1] and len(scores[0]) == 12  # the 12 scans the cold start left
+
+
 def test_the_workers_record_their_campaigns_rounds(seeded):
     from pipelines.experiment_records import Records, RoundRecord
 
@@ -758,3 +777,44 @@ def test_the_batch_aware_pick_is_compared_with_plain_top_k(experiment):
     # L_BRDF is lower on every material: clear; the angular error is the same: within noise
     assert table.count("clear: Δ") == 2 and "within noise: Δ 0" in table
     assert set(JUDGED) >= set(b["every_budget"])
+
+
+def test_warm_started_siblings_share_only_their_first_model(library, tmp_path, monkeypatch):
+    """A warm-started campaign's first model is trained from scratch like a sibling's, so it is
+    shared; every later one starts from the campaign's own previous model, so none is."""
+    from catalog.models import Checkpoint
+    from pipelines import shared_models
+    from pipelines.campaigns import create_campaign
+
+    monkeypatch.delenv("UMAT_AL_RUNS", raising=False)
+    cat, _ = _catalog(tmp_path / "warm.db", library)
+    for name in ("w-sigma_brdf-s0", "w-random-s0", "c-random-s0"):
+        create_campaign(cat, name, strategy=name.split("-")[1], budgets=[50, 100], preset="tiny", steps=10,
+                        labels="campaign", settings=FAST, warm_start=name.startswith("w-"))
+    with cat.session() as s:
+        a = _campaign(s, "w-sigma_brdf-s0")
+        pool_ids = list(s.scalars(select(Material.id).where(Material.split == "pool").order_by(Material.code)))
+        cold = Round(campaign_id=a.id, index=0, budget=50, strategy="cold_start", state="done", timings={})
+        s.add(cold)
+        s.flush()
+        s.add_all(Selection(round_id=cold.id, material_id=mid, rank=i + 1, score=0.0, status="measured")
+                  for i, mid in enumerate(pool_ids[:12]))
+        s.commit()
+    planned = shared_models.upcoming(cat, "w-random-s0", ["w-sigma_brdf-s0"])
+    assert [(u.index, len(u.codes)) for u in planned] == [(1, 12)]  # not the 100% one: it starts warm
+    # a campaign trained from scratch plans its 100% round too (its cold start is its own: the
+    # sibling trains otherwise)
+    assert [u.index for u in shared_models.upcoming(cat, "c-random-s0", ["w-sigma_brdf-s0"])] == [2]
+    with cat.session() as s:  # a cold and a warm campaign never share: their later rounds differ
+        assert not shared_models._same_recipe(_campaign(s, "w-random-s0"), _campaign(s, "c-random-s0"))
+        b = _campaign(s, "w-random-s0")
+        trained = Round(campaign_id=b.id, index=1, budget=50, strategy="random", state="selecting", timings={})
+        s.add(trained)
+        s.flush()
+        ck = Checkpoint(campaign_id=b.id, round_id=trained.id, path="x", preset="tiny", step=10)
+        s.add(ck)
+        s.flush()
+        trained.checkpoint_id = ck.id
+        s.commit()
+    assert shared_models.upcoming(cat, "w-random-s0", ["w-sigma_brdf-s0"]) == []
+    cat.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -499,11 +500,18 @@ def test_skip_gets_a_replacement_in_the_next_round(tmp_path, library, backend):
 
 @pytest.mark.sqlite_only  # what it checks is the training's starting weights, not the catalog
 def test_warm_start_begins_from_the_previous_rounds_weights(tmp_path, library, backend):
-    cat = make_lab(tmp_path, library, backend, budgets=(25, 100), steps=5, warm_start=True)
+    cat = make_lab(tmp_path, library, backend, budgets=(25, 100), steps=60, warm_start=True,
+                   settings={"epochs": 8, "min_steps": 1, "warm_epochs": 1})
     drive(cat, library)
     with cat.session() as s:
         r1, r2 = (s.scalar(select(Round).where(Round.index == i)) for i in (1, 2))
-        assert r2.checkpoint.config["steps_done"] == 5  # its own schedule, from round 1's weights
+        fitted = [set(json.loads((run_folder(cat, r.checkpoint.path) / "heldout.json").read_text())["train"])
+                  for r in (r1, r2)]
+        assert r1.checkpoint.config["steps_done"] == math.ceil(8 * len(fitted[0]) / 2)  # from scratch: epochs
+        added = len(fitted[1] - fitted[0])
+        assert 0 < added < len(fitted[1])
+        # its own schedule, from round 1's weights: warm_epochs passes over what round 1 did not fit
+        assert r2.checkpoint.config["steps_done"] == math.ceil(1 * added / 2)
         assert r2.checkpoint.config["init_weights"] == r1.checkpoint.path
         started = json.loads((run_folder(cat, r2.checkpoint.path) / "config.json").read_text())["data"]["init_weights"]
         assert started["generator_sha256"] == r1.checkpoint.sha256  # the model round 1 was scored with
@@ -520,6 +528,10 @@ def test_a_rounds_steps_grow_with_its_materials_within_floor_and_cap():
     camp = Campaign(name="c", preset="tiny", steps=1000, seed=0, settings={"epochs": 100, "min_steps": 50})
     assert [round_steps(camp, n, 16) for n in (4, 40, 400)] == [50, 250, 1000]
     assert round_steps(Campaign(name="c", steps=77, settings={"epochs": 0}), 400, 16) == 77  # a fixed count
+    # warm-started: warm_epochs (default 150) passes over the materials added, in the same bounds
+    assert [round_steps(camp, 400, 16, n_added=n) for n in (1, 40, 400)] == [50, 375, 1000]
+    camp.settings["warm_epochs"] = 0  # 0: as from scratch
+    assert round_steps(camp, 400, 16, n_added=40) == 1000
 
 
 def test_a_validation_carve_out_too_large_is_refused_before_training(tmp_path, library, backend):

@@ -35,6 +35,9 @@ def experiment(
     preset: Annotated[str, typer.Option("--preset", help=PRESET_HELP)] = DEFAULT_PRESET,
     steps: Annotated[Optional[int], typer.Option("--steps", help="The most training steps a round may take "
                                                  f"(default: {DEFAULT_STEPS}).")] = None,
+    warm_start: Annotated[bool, typer.Option("--warm-start", help="Start each round after a campaign's first "
+                                             "from its previous round's model, training warm_epochs passes over "
+                                             "the materials added (campaign create --warm-start).")] = False,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the cold start, training and random picks "
                                                 "(default: 0).")] = None,
     seeds: Annotated[Optional[str], typer.Option(
@@ -82,7 +85,8 @@ def experiment(
         raise UmatError(f"--seed {seed} and --seeds {seeds}: give one of them "
                         f"(--seeds {seed} is the same as --seed {seed})")
     config = ExperimentConfig(library=library, strategies=_csv(strategies, "strategy"),
-                              budgets=parse_budgets(budgets), preset=preset, steps=steps, seed=seed or 0,
+                              budgets=parse_budgets(budgets), preset=preset, steps=steps, warm_start=warm_start,
+                              seed=seed or 0,
                               seeds=parse_seeds(seeds) if seeds is not None else None, name=name,
                               db=db, settings=parse_settings(options or []), records=records, turns=turns)
 
