@@ -58,22 +58,28 @@ class FamilyStatus:
     scans: int
     labeled: int
     unlabeled: int
+    retired: int = 0  # not in the other counts: out of every pool and the test split (material retire)
 
 
 def status(session: Session) -> list[FamilyStatus]:
-    """Per family: materials, the split, scans, measured (labeled) and unmeasured materials."""
+    """Per family: the materials in use (not retired), their split, scans, measured (labeled) and
+    unmeasured ones; and how many are retired."""
     rows = []
+    active = Material.retired_at.is_(None)
     mats = {fid: (n, t, lab) for fid, n, t, lab in session.execute(
         select(Material.family_id, func.count(Material.id),
                func.sum(case((Material.split == "test", 1), else_=0)),
                func.sum(case((_labeled(), 1), else_=0)))
-        .group_by(Material.family_id))}
+        .where(active).group_by(Material.family_id))}
+    retired = dict(session.execute(select(Material.family_id, func.count(Material.id))
+                                   .where(~active).group_by(Material.family_id)).all())
     scans = dict(session.execute(select(Material.family_id, func.count(Scan.id))
-                                 .join(Scan, Scan.material_id == Material.id)
+                                 .join(Scan, Scan.material_id == Material.id).where(active)
                                  .group_by(Material.family_id)).all())
     for fam in session.scalars(select(Family).order_by(Family.group, Family.name)):
         n, t, lab = mats.get(fam.id, (0, 0, 0))
         n, t, lab = int(n or 0), int(t or 0), int(lab or 0)
-        rows.append(FamilyStatus(fam.name, fam.group, n, n - t, t, int(scans.get(fam.id, 0)), lab, n - lab))
+        rows.append(FamilyStatus(fam.name, fam.group, n, n - t, t, int(scans.get(fam.id, 0)), lab, n - lab,
+                                 int(retired.get(fam.id, 0))))
     return rows
 

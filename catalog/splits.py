@@ -104,12 +104,13 @@ def assign_splits(session: Session, materials: Iterable[Material], *, seed: int 
     by_family: dict[int, list[Material]] = defaultdict(list)
     for m in new:
         by_family[m.family_id].append(m)
+    in_use = Material.retired_at.is_(None)  # a retired material counts towards no target
     totals = dict(session.execute(
-        select(Material.family_id, func.count()).where(Material.family_id.in_(by_family))
+        select(Material.family_id, func.count()).where(Material.family_id.in_(by_family), in_use)
         .group_by(Material.family_id)).all())
     tests = dict(session.execute(
         select(Material.family_id, func.count())
-        .where(Material.family_id.in_(by_family), Material.split == "test")
+        .where(Material.family_id.in_(by_family), Material.split == "test", in_use)
         .group_by(Material.family_id)).all())
     for family_id, members in by_family.items():
         existing_tests = tests.get(family_id, 0) - sum(m.split == "test" for m in members)
@@ -128,9 +129,11 @@ class FamilySplit:
 
 
 def family_splits(session: Session) -> list[FamilySplit]:
-    """Per family with materials: how many it has, how many of them are test materials."""
+    """Per family with materials in use: how many it has, how many of them are test materials
+    (retired ones count in neither)."""
     rows = session.execute(select(Family.name, Material.split, func.count())
                            .join(Material, Material.family_id == Family.id)
+                           .where(Material.retired_at.is_(None))
                            .group_by(Family.name, Material.split)).all()
     counts: dict[str, dict[str, int]] = defaultdict(lambda: {"pool": 0, "test": 0})
     for name, split, n in rows:
@@ -169,7 +172,7 @@ def set_split(session: Session, codes: Iterable[str], split: str) -> list[str]:
 def apply_rule(session: Session, rule: SplitRule, *, seed: int = 0) -> list[str]:
     """Record `rule` and top every family up to it: pool materials (smallest keys first) move to
     the test split, never back.  The codes that moved."""
-    pool = list(session.scalars(select(Material).where(Material.split == "pool")))
+    pool = list(session.scalars(select(Material).where(Material.split == "pool", Material.retired_at.is_(None))))
     assign_splits(session, pool, seed=seed, rule=rule)
     moved = sorted(m.code for m in pool if m.split == "test")
     _refuse_if_used(session, moved)

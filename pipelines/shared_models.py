@@ -12,7 +12,11 @@ row.  Where they differ (a training set that changed meanwhile, a training recip
 records something campaign-specific), `jobs.train` moves the copy aside and trains from
 scratch: a reuse can cost time, never give a round a model of other data.
 
-Evaluation and scoring are not shared: they are steps of each campaign's own round.
+A warm-started campaign (`--warm-start`) trains only its first model from scratch: that one is
+shared like any other; every later round starts from the campaign's own previous model, so none is.
+
+Evaluation is not shared: it is a step of each campaign's own round.  Scoring takes a sibling's
+scores where the model and σ settings are the same (`pipelines.jobs.score`).
 Checkpoint files (written once, replaced only by rename, never changed in place) are hard
 links to the sibling's where the file system allows; everything else is copied.  Each reuse
 is an `experiment.model_reused` event in the catalog.

@@ -154,6 +154,23 @@ def test_a_retired_material_is_not_in_a_new_campaigns_pool_and_is_listed_as_reti
         assert set(pool(s, s.get(Campaign, camp.id)).code.values()) == {"A", "C"}
 
 
+def test_status_and_the_split_count_no_retired_material(lab):
+    """`status` counts the materials in use and says how many are retired; the split's targets
+    (new imports, `split show`) count only materials in use."""
+    from catalog.splits import assign_splits, check_rule
+
+    for code in "ABC":
+        assert cli(lab, "material", "retire", code).exit_code == 0
+    with lab.session() as s:  # 5 new satins: 6 in use with T at 20%, one test material (T): none more
+        new = [add_material(s, code) for code in "DEFGH"]
+        assign_splits(s, new, rule=check_rule(0.2, 0))  # counting the 3 retired: 9, two, one more
+        s.commit()
+        assert sorted(m.split for m in new) == ["pool"] * 5
+    satin = next(r for r in json.loads(cli(lab, "status", "--json").output) if r["family"] == "satin")
+    assert (satin["materials"], satin["pool"], satin["test"], satin["scans"], satin["retired"]) == (6, 5, 1, 6, 3)
+    assert json.loads(cli(lab, "split", "show", "--json").output)["families"]["satin"] == {"materials": 6, "test": 1}
+
+
 def test_an_untested_test_material_may_be_retired_and_leaves_the_test_split(lab, tmp_path):
     assert cli(lab, "material", "retire", "T", "--reason", "torn").exit_code == 0
     with lab.session() as s:
