@@ -42,6 +42,7 @@ from pipelines import jobs, lease as leases, selecting, stopping
 from pipelines.campaigns import (check_budgets, current_round, get_campaign, is_cold_start, is_final, is_finished,
                                  next_budget, pool, stop_of, stop_rule, target_count)
 from pipelines.formatting import json_safe
+from pipelines.progress import training_progress
 from pipelines.recipe import setting
 from pipelines.report import write_round_report
 from pipelines.round_metrics import round_calibration
@@ -383,7 +384,8 @@ def skip(cat: Catalog, code: str, *, reason: str, campaign: str | None = None, a
 
 
 def status(cat: Catalog, campaign: str | None = None) -> dict[str, Any]:
-    """Where a campaign stands: its rounds, the current one's state and requests, the lease."""
+    """Where a campaign stands: its rounds, the current one's state and requests, the lease, and
+    for a round in training how far its trainer is (`pipelines.progress`)."""
     with cat.session() as s:
         camp = get_campaign(s, campaign)
         rounds = list(s.scalars(select(Round).where(Round.campaign_id == camp.id).order_by(Round.index)))
@@ -404,6 +406,7 @@ def status(cat: Catalog, campaign: str | None = None) -> dict[str, Any]:
                     "n_train": (r.metrics or {}).get("n_train"), "l_brdf": test.get("l_brdf"),
                     "angular_deg": test.get("angular_deg"), "timings": r.timings or {}, "error": r.error}
 
+        training = rnd is not None and rnd.state == "training"
         return {"campaign": camp.name, "strategy": camp.strategy, "budgets": list(camp.budgets),
                 "round": rnd.index if rnd else None, "budget": rnd.budget if rnd else None,
                 "state": rnd.state if rnd else "new", "error": rnd.error if rnd else None,
@@ -412,4 +415,5 @@ def status(cat: Catalog, campaign: str | None = None) -> dict[str, Any]:
                 "lease": {"holder": leases.holder_name(camp.lease_holder),
                           "since": camp.lease_acquired_at.isoformat() if camp.lease_acquired_at else None,
                           "expires": camp.lease_expires_at.isoformat() if camp.lease_expires_at else None},
-                "rounds": [brief(r) for r in rounds]}
+                "rounds": [brief(r) for r in rounds],
+                "training_progress": training_progress(cat, camp.name, rnd.index) if training else None}

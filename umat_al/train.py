@@ -16,7 +16,8 @@ Resuming restores them all, so k steps, a kill, and a resume to n give the weigh
 straight.  On CPU, deterministic algorithms are switched on for the run.
 
 A run directory holds config.json (what would make two runs differ, the materials included),
-heldout.json (the codes trained on and held out), history.json (losses and validation metrics) and checkpoints/ (umat_al.checkpoint).
+heldout.json (the codes trained on and held out), history.json (losses and validation metrics), progress.json
+(how far it is: step, latest losses, ETA; reporting only) and checkpoints/ (umat_al.checkpoint).
 An existing run directory is only reused by `resume=True` with the same configuration.
 """
 
@@ -24,11 +25,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import random
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +58,15 @@ SELECT_ON = ("l1", "l_brdf", "angular_deg", "rough_l1", "spec_l1")
 #: on CPU (oneDNN) for the tiny preset (bench/bench_train_step.py prints the ratio).
 MEMORY_FORMAT = torch.channels_last
 BASELINE_LOSSES = LossConfig(adv=0.0, style=0.0, freq=0.0, cons=0.0, cutmix_prob=0.0)
+#: Where a run says how far it is (step, steps, latest loss and validation L_BRDF, ETA): its folder's
+#: progress.json, rewritten as it trains.
+PROGRESS_FILE = "progress.json"
+#: A progress line (and progress.json) at most every this many steps and this many seconds,
+#: whichever comes later: a few lines a minute in a cron log, whatever the pace.
+REPORT_EVERY_STEPS = 50
+REPORT_EVERY_S = 30.0
+
+_log = logging.getLogger("umat_al.train")
 
 
 @dataclass(frozen=True)
@@ -293,7 +306,8 @@ def train_step(G: torch.nn.Module, D: torch.nn.Module | None, opt_g: torch.optim
 
 
 def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfig(), *,
-          val_pairs: Sequence | None = None, resume: bool = False, progress: bool = True,
+          val_pairs: Sequence | None = None, resume: bool = False,
+          progress: bool | Callable[[dict[str, Any]], None] = True,
           split: dict[str, Any] | None = None, init_from: str | Path | None = None,
           init_weights: str | Path | None = None, until: int | None = None) -> TrainResult:
     """Train on `pairs` (Pair or (scan_path, maps_path)); checkpoints and logs go to `out_dir`.
@@ -302,6 +316,9 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
     with the training codes and `split` (how they were chosen), in out_dir/heldout.json.
     `until` stops this call at that step (checkpointed; resume to go on) without changing the
     schedule, which always spans `config.steps`.
+
+    `progress`: a rich bar on a terminal, else lines on logger `umat_al.train` (a callable also
+    gets each line's record); out_dir/progress.json says how far the run is either way (`_Progress`).
 
     `init_weights` (a run directory or checkpoint) starts the generator from that model's weights
     (its BEST where it has one): a new run with its own optimiser and schedule from step 0.
@@ -411,7 +428,10 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
 
     end = config.steps if until is None else max(0, min(config.steps, until))
     l1_only = dataclasses.replace(config.losses, adv=0.0, style=0.0, freq=0.0)
-    bar = _Progress(enabled=progress, total=config.steps, done=step)
+    bar = _Progress(progress, out, total=config.steps, done=step)
+    if bar.lines:
+        _log.debug("training steps %d to %d of %d: %d materials, %d validation, batch %d, %dpx crops, preset %s",
+                   step, end, config.steps, len(pairs), len(val), config.batch, patch, config.preset)
     try:
         G.train()
         while step < end and not stopped:
@@ -437,13 +457,15 @@ def train(pairs: Sequence, out_dir: str | Path, config: TrainConfig = TrainConfi
             if step % config.log_every == 0:
                 history.append({"step": step, **_mean_rows(window)})
                 window = []
+                bar.debug(history[-1])
             if val_set is not None and (step % config.val_every == 0 or step == config.steps):
                 validate_and_select()
             if step % config.ckpt_every == 0 or step in (config.steps, end) or stopped:
                 save_all()
-            bar.update(step, row, val_history[-1] if val_history else None)
+            bar.update(step, row, val_history)
         if ckpt is not None and ckpt.step >= config.steps and not (out / "history.json").exists():
             save_all()
+        bar.finish(step, final=step >= config.steps or stopped)
     finally:
         bar.close()
         torch.use_deterministic_algorithms(deterministic)
@@ -466,27 +488,104 @@ def _small_materials(dataset: PairDataset, patch: int, *, enlarged: bool) -> lis
 
 
 class _Progress:
-    """A rich progress bar showing the latest losses and validation L_BRDF (or nothing)."""
+    """How a run reports while it trains; nothing of it touches what is trained.
 
-    def __init__(self, *, enabled: bool, total: int, done: int):
+    `progress` True: on a terminal (stderr) a rich bar with the latest losses and validation
+    L_BRDF; elsewhere (cron, a pipe) a line on logger `umat_al.train` at most every
+    REPORT_EVERY_STEPS steps and REPORT_EVERY_S seconds, whichever comes later, and one at the
+    run's last step.  A callable: those lines, and the callable called with each line's record.
+    False: neither.  Whatever `progress` is, the record goes to the run's progress.json at the same
+    cadence and where this call stops (`umat-al round status` reads it)."""
+
+    def __init__(self, progress: bool | Callable[[dict[str, Any]], None], out: Path, *, total: int, done: int):
+        self.out, self.total = out, total
+        self.first, self.t0 = done, time.perf_counter()
+        self.written, self.said, self.at = done, None, self.t0
+        self.latest: tuple[int, dict[str, float], list[dict[str, float]]] | None = None
+        self.callback = progress if callable(progress) else None
+        self.lines = bool(progress) and (self.callback is not None or not sys.stderr.isatty())
         self.bar = None
-        if not enabled:
+        if not progress or self.lines:
             return
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                            TextColumn("{task.fields[info]}"), transient=False)
+                            TextColumn("{task.fields[info]}"), console=Console(stderr=True), transient=False)
         self.task = self.bar.add_task("train", total=total, completed=done, info="")
         self.bar.start()
 
-    def update(self, step: int, row: dict[str, float], val: dict[str, float] | None) -> None:
-        if self.bar is None:
+    def update(self, step: int, row: dict[str, float], val_history: list[dict[str, float]]) -> None:
+        """After step `step`: its logged losses `row`, and the validations so far."""
+        self.latest = (step, row, val_history)
+        if self.bar is not None:
+            val = val_history[-1] if val_history else None
+            info = "  ".join(f"{k} {row[k]:.4f}" for k in ("loss_g", "loss_d") if k in row)
+            if val and "l_brdf" in val:
+                info += f"  val L_BRDF {val['l_brdf']:.4f}"
+            self.bar.update(self.task, completed=step, info=info)
+        if step - self.written >= REPORT_EVERY_STEPS and time.perf_counter() - self.at >= REPORT_EVERY_S:
+            self._report(line=True)
+
+    def debug(self, logged: dict[str, float]) -> None:
+        """A DEBUG line with the mean losses of one log interval (`log_every` steps), where lines are on."""
+        if self.lines and _log.isEnabledFor(logging.DEBUG):
+            _log.debug("step %d: %s", logged["step"],
+                       ", ".join(f"{k} {v:.4f}" for k, v in logged.items() if k != "step"))
+
+    def finish(self, step: int, *, final: bool) -> None:
+        """Where this call stops (the run's end when `final`): the record written, and a line at the end."""
+        if self.latest is None:
             return
-        info = "  ".join(f"{k} {row[k]:.4f}" for k in ("loss_g", "loss_d") if k in row)
-        if val and "l_brdf" in val:
-            info += f"  val L_BRDF {val['l_brdf']:.4f}"
-        self.bar.update(self.task, completed=step, info=info)
+        if final and self.said != step:
+            self._report(line=True)
+        elif self.written != step:
+            self._report(line=False)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.stop()
+
+    def _report(self, *, line: bool) -> None:
+        record = self._record()
+        checkpoint.write_json_atomic(self.out / PROGRESS_FILE, record)
+        self.written, self.at = record["step"], time.perf_counter()
+        if not (line and self.lines):
+            return
+        _log.info("%s", progress_text(record))
+        self.said = record["step"]
+        if self.callback is not None:
+            self.callback(record)
+
+    def _record(self) -> dict[str, Any]:
+        """What progress.json holds: step, steps, the latest loss (L_G) and validation L_BRDF, the
+        best validation L_BRDF so far, the seconds left at this call's pace, and when."""
+        step, row, val_history = self.latest
+        seen = [v["l_brdf"] for v in val_history if "l_brdf" in v]
+        pace = (time.perf_counter() - self.t0) / max(1, step - self.first)
+        return {"step": step, "steps": self.total, "loss": row.get("loss_g"),
+                "val_l_brdf": seen[-1] if seen else None, "best_val_l_brdf": min(seen) if seen else None,
+                "eta_s": round(pace * max(0, self.total - step), 1),
+                "updated_at": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+
+
+def progress_text(record: dict[str, Any]) -> str:
+    """'training: step 120 of 2000, loss 0.4123, validation L_BRDF 0.2561 (best 0.2511), ETA 3 min 20 s'."""
+    text = f"training: step {record['step']} of {record['steps']}"
+    if record.get("loss") is not None:
+        text += f", loss {record['loss']:.4f}"
+    if record.get("val_l_brdf") is not None:
+        text += f", validation L_BRDF {record['val_l_brdf']:.4f} (best {record['best_val_l_brdf']:.4f})"
+    if record["step"] < record["steps"] and record.get("eta_s") is not None:
+        text += f", ETA {duration_text(record['eta_s'])}"
+    return text
+
+
+def duration_text(seconds: float) -> str:
+    """45 -> '45 s', 200 -> '3 min 20 s', 4000 -> '1 h 07 min'."""
+    seconds = max(0, round(seconds))
+    if seconds < 60:
+        return f"{seconds} s"
+    if seconds < 3600:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"

@@ -1,5 +1,6 @@
 """What every command shares: the --db/--store options, the consoles (umat_al.cli._console: every
-string printed as text) and the error-to-exit-code mapping, a refused write included."""
+string printed as text) and the error-to-exit-code mapping, a refused write included (its line
+also copied into the --log-file: umat_al.cli._logging)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import typer
 
 from catalog.errors import CatalogError
 from umat_al.cli._console import console, err_console, labelled  # noqa: F401 (the commands print through them)
+from umat_al.cli._logging import record_error
 from umat_al.errors import UmatError
 from umat_al.sizes import PRESETS
 
@@ -100,7 +102,9 @@ def _write_failed_line(code: int, filename: str | None) -> str:
 
 
 def _fail(message: str, exit_code: int) -> typer.Exit:
+    """Print the one `error: …` line (copied into the --log-file, stamped) and return the Exit to raise."""
     err_console.print(labelled("error:", "red", message), soft_wrap=True)
+    record_error(message)
     return typer.Exit(exit_code)
 
 

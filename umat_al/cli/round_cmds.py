@@ -15,9 +15,10 @@ from rich.table import Column, Table
 from pipelines.campaigns import DEFAULT_BUDGETS, DEFAULT_PRESET, DEFAULT_STEPS, DEFAULT_STRATEGY
 from pipelines.recipe import DEFAULTS
 from umat_al.cli import app
-from umat_al.cli._common import (PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console, err_console,
+from umat_al.cli._common import (EXIT_WRITE, PRESET_HELP, DbOption, JsonOption, StoreOption, budget_text, console,
                                  listed, user_errors, writes_into)
 from umat_al.cli._console import TextConsole, labelled
+from umat_al.cli._logging import PipelineLog, situate, training_progress
 from umat_al.cli.split_cmds import print_split, split_summary
 from umat_al.strategies import STRATEGIES
 
@@ -205,27 +206,69 @@ def _stopped(stop: dict) -> str:
     return f"stopped by its rule at round {stop['round']} ({_num(stop['budget'])}%): {stop['why']}"
 
 
+#: Exit codes a command already means something by (README, "Exit codes"): not for --exit-code-when-idle.
+TAKEN_EXIT_CODES = {1: "fsck found a missing or corrupt file", 2: "bad input or usage", 3: "a catalog problem",
+                    4: "a rejected import", EXIT_WRITE: "a file could not be written",
+                    75: "another run holds the campaign"}
+
+
 @rounds.command("run")
 @user_errors
 def round_run(campaign: CampaignOption = None, db: DbOption = None, store: StoreOption = None,
-              as_json: JsonOption = False) -> None:
+              as_json: JsonOption = False,
+              idle_exit: Annotated[Optional[int], typer.Option(
+                  "--exit-code-when-idle", metavar="N",
+                  help="Exit with N (e.g. 10) when the run did nothing: the round waits for labels, or the "
+                       "campaign is finished (default: 0, as when it did work).")] = None) -> None:
     """Do whatever the campaign's round needs now (train, score, select), then return; cron calls this.
 
     Safe to run twice, after a kill, and concurrently: a second process exits at once with code 75.
-    Example: umat-al round run --campaign lab
+    Its log lines (stderr; stamped with time, level, campaign and round off a terminal) say what it
+    does, training progress included.
+    Example: umat-al round run --campaign lab --exit-code-when-idle 10
     """
-    from catalog.db import open_catalog
+    from catalog.db import open_catalog, where as shown_db
     from pipelines.rounds import run
 
-    def log(line: str) -> None:
-        warning = line.startswith("warning:")  # e.g. a model that does not beat the trivial predictor
-        err_console.print(line, style="yellow" if warning else None, soft_wrap=True)
-
+    _check_idle_exit(idle_exit)
     with open_catalog(db, store) as cat, writes_into(cat.runs):
-        result = run(cat, campaign, log=log, progress=sys.stderr.isatty())
+        log = PipelineLog(situate(*_current_round(cat, campaign)))
+        log.debug(f"catalog {shown_db(cat.url)}, store {cat.store.root}, runs folder {cat.runs}")
+        result = run(cat, campaign, log=log.line, progress=training_progress())
     if as_json:
         console.print_json(json.dumps(result.as_dict()))
+    else:
+        _say_where(result)
+    if idle_exit is not None and not result.actions:
+        raise typer.Exit(idle_exit)
+
+
+def _check_idle_exit(code: int | None) -> None:
+    """Refuse an --exit-code-when-idle that cannot be told from another outcome, before any work."""
+    from umat_al.errors import UmatError
+
+    if code is None:
         return
+    if not 0 <= code <= 125:
+        raise UmatError(f"--exit-code-when-idle {code}: expected an exit code from 0 to 125")
+    if code in TAKEN_EXIT_CODES:
+        raise UmatError(f"--exit-code-when-idle {code}: {code} already means {TAKEN_EXIT_CODES[code]}; "
+                        f"choose another (e.g. 10)")
+
+
+def _current_round(cat, campaign: str | None) -> tuple[str, int | None]:
+    """(the campaign's name, its current round's index or None): what the log lines are about
+    until the pipeline's messages name another round."""
+    from pipelines.campaigns import current_round, get_campaign
+
+    with cat.session() as s:
+        camp = get_campaign(s, campaign)
+        rnd = current_round(s, camp)
+        return camp.name, rnd.index if rnd is not None else None
+
+
+def _say_where(result) -> None:
+    """The line `round run` ends with: where the campaign stands, and what it waits for."""
     where = f"campaign {result.campaign}: round {result.round} {result.state}"
     if result.stopped:
         _say(f"{where}; {_stopped(result.stopped)}; nothing more to do (`umat-al report --campaign "
@@ -249,6 +292,7 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     Example: umat-al round status --campaign lab --json
     """
     from catalog.db import open_catalog
+    from pipelines.progress import progress_line
     from pipelines.rounds import status
 
     with open_catalog(db, store) as cat:
@@ -263,12 +307,27 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
              if st["round"] is not None else "no round yet (the first `umat-al round run` starts round 0)")
     _say(f"campaign {st['campaign']}: {where}; labelled {st['labeled']}/{st['pool']}; "
          f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
+    if st["training_progress"]:
+        _say(progress_line(st["training_progress"], running=_lease_live(st["lease"])))
     _say(_stopped(st["stopped"]) if st["stopped"] else f"stopping rule: {st['stop_rule']}")
     if st["lease"]["holder"]:
         _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
              f"(expires {st['lease']['expires']})")
     if st["error"]:
         console.print(labelled("last error:", "red", st["error"]), soft_wrap=True)
+
+
+def _lease_live(lease: dict) -> bool:
+    """Whether a run holds the campaign now: a holder whose lease has not expired."""
+    from datetime import datetime, timezone
+
+    if not lease["holder"]:
+        return False
+    try:
+        expires = datetime.fromisoformat(lease["expires"])
+    except (TypeError, ValueError):
+        return True
+    return expires.replace(tzinfo=expires.tzinfo or timezone.utc) > datetime.now(timezone.utc)
 
 
 def _print_rounds(rounds: list[dict]) -> None:
