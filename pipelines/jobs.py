@@ -38,7 +38,7 @@ from pipelines.campaigns import pool
 from pipelines.evaluation import calibrate, pool_means, test_metrics, uncertainty
 from pipelines.formatting import json_safe, trained_on
 from pipelines.lease import Lease
-from pipelines.map_columns import score_columns
+from pipelines.map_columns import score_columns, score_sigmas
 from pipelines.recipe import maps_tiles, round_training, setting
 from pipelines.round_metrics import headline, train_curve, trivial_warning, untested_warning
 from pipelines.workspace import (link_measurement, link_scan, model_dir, npy_bytes, round_dir, run_folder,
@@ -358,8 +358,8 @@ def score(step: Step, *, final: bool) -> str:
         with step.cat.transaction(actor=step.actor) as tx:
             step.lease.fence(tx.session)
             tx.session.add_all(Score(round_id=rnd.id, scan_id=sc.scan_id, sigma_brdf=sc.sigma_brdf,
-                                     sigma_normals=sc.sigma_normals, sigma_rough=sc.sigma_rough,
-                                     sigma_spec=sc.sigma_spec, map_sha256=sc.map_sha256, embedding=sc.embedding)
+                                     **score_columns(score_sigmas(sc)), map_sha256=sc.map_sha256,
+                                     embedding=sc.embedding)
                                for sc in reused.values())
             tx.event("round.scores_reused", f"{camp.name}/{rnd.index}", scores=len(reused), sources=sources)
         scored += len(reused)
