@@ -187,3 +187,9 @@ def test_training_reports_to_a_callback_without_changing_what_is_trained(tmp_pat
     assert [r["step"] for r in records] == [1, 2, 3, 4] and records[-1]["eta_s"] == 0.0
     assert json.loads((tmp_path / "a" / "progress.json").read_text())["step"] == 4
     assert reported.history == quiet.history
+
+
+def test_every_command_lists_the_log_options_and_nothing_else_added():
+    """-q, -v and --log-file after a command's name; no shell-completion options (the root's are off)."""
+    shown = runner.invoke(app, ["campaign", "create", "--help"], env={"COLUMNS": "200"}).output
+    assert "--log-file" in shown and "--quiet" in shown and "completion" not in shown

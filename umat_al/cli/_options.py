@@ -61,7 +61,7 @@ def _command_options(quiet: Annotated[bool, typer.Option(
 
 def command_params() -> list:
     """Fresh click parameters for -q, -v and --log-file, as typer builds them."""
-    holder = typer.Typer()
+    holder = typer.Typer(add_completion=False)
     holder.command()(_command_options)
     return list(typer.main.get_command(holder).params)
 

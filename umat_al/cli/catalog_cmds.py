@@ -186,7 +186,7 @@ def status(db: DbOption = None, store: StoreOption = None, as_json: JsonOption =
     if as_json:
         console.print_json(json.dumps([asdict(r) for r in rows]))
         return
-    cols = ("materials", "pool", "test", "scans", "labeled", "unlabeled")
+    cols = ("materials", "pool", "test", "scans", "labeled", "unlabeled", "retired")
     table = Table("family", "group", *cols, title=f"catalog {shown(cat.url)}")
     for r in rows:
         table.add_row(r.family, r.group, *(str(getattr(r, c)) for c in cols))
