@@ -28,6 +28,8 @@ wait for labels or the campaign is finished; run again at once, it changes nothi
 
 from __future__ import annotations
 
+import csv
+import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -287,6 +289,24 @@ class WorkItem:
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+
+#: The columns of the worklist as CSV (`umat-al next --format csv`, the served worklist.csv).
+CSV_COLUMNS = ("code", "family", "rank", "sigma_brdf", "expected_l_brdf", "expected_low", "expected_high",
+               "reason", "thumbnail", "round")
+
+
+def worklist_csv(items: list[WorkItem]) -> str:
+    """The worklist as CSV: CSV_COLUMNS, numbers to 6 significant digits, empty where there is none."""
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(CSV_COLUMNS)
+    for i in items:
+        writer.writerow([i.code, i.family, i.rank,
+                         *("" if v is None else f"{v:.6g}"
+                           for v in (i.sigma_brdf, i.expected_l_brdf, i.expected_low, i.expected_high)),
+                         i.reason, i.thumbnail or "", i.round])
+    return out.getvalue()
 
 
 def worklist(cat: Catalog, campaign: str | None = None, *, k: int | None = None) -> tuple[str, list[WorkItem]]:

@@ -41,6 +41,7 @@ def _global_options(
 from umat_al.cli import catalog_cmds, model_cmds, report_cmds, round_cmds, scanner_cmds, synth_cmds  # noqa: E402,F401
 from umat_al.cli import experiment_cmds, export_cmds, material_cmds  # noqa: E402,F401
 from umat_al.cli import split_cmds  # noqa: E402,F401
+from umat_al.cli import serve_cmds  # noqa: E402,F401
 
 
 def main() -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from pathlib import Path
@@ -351,7 +350,7 @@ def next_(campaign: CampaignOption = None,
     Example: umat-al next --k 10 --format csv > worklist.csv
     """
     from catalog.db import open_catalog
-    from pipelines.rounds import worklist
+    from pipelines.rounds import worklist, worklist_csv
     from umat_al.errors import UmatError
 
     if fmt not in ("table", "csv", "json"):
@@ -362,14 +361,7 @@ def next_(campaign: CampaignOption = None,
         console.print_json(json.dumps([i.as_dict() for i in items]))
         return
     if fmt == "csv":
-        writer = csv.writer(sys.stdout)
-        writer.writerow(["code", "family", "rank", "sigma_brdf", "expected_l_brdf", "expected_low", "expected_high",
-                         "reason", "thumbnail", "round"])
-        for i in items:
-            writer.writerow([i.code, i.family, i.rank,
-                             *("" if v is None else f"{v:.6g}"
-                               for v in (i.sigma_brdf, i.expected_l_brdf, i.expected_low, i.expected_high)),
-                             i.reason, i.thumbnail or "", i.round])
+        sys.stdout.write(worklist_csv(items))
         return
     if not items:
         _say(f"campaign {name}: nothing requested now (`umat-al round status` says why)")
