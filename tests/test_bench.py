@@ -131,3 +131,39 @@ def test_train_gap_refuses_a_folder_that_is_not_a_run_of_this_library(synth_libr
     wrong = subprocess.run([*gap, str(other)], capture_output=True, text=True, timeout=120)
     assert wrong.returncode != 0 and "velvet-9999" in wrong.stderr and "another library?" in wrong.stderr
     assert sorted(p.name for p in other.iterdir()) == before  # reads only
+
+
+def test_a_warm_learning_curve_starts_each_share_from_the_previous_ones_model(synth_library, tmp_path):
+    """`--warm`: the 50% row fine-tunes the 25% model of its seed for warm_epochs passes over the
+    materials it adds (the subsets nest); bench/warm_vs_scratch.py pairs it with a scratch row."""
+    import math
+
+    library = synth_library(84, 64, 5)
+    args = ["--fractions", "25,50", "--seeds", "0", "--steps", "40", "--set", "epochs=2", "--set", "warm_epochs=1",
+            "--set", "min_steps=1", "--set", "samples=2", "--set", "tile=64", "--set", "train.batch=2",
+            "--set", "train.patch=32"]
+    run = lambda *extra: subprocess.run([sys.executable, str(BENCH), "--library", str(library), "--out", str(tmp_path),
+                                         *args, *extra], capture_output=True, text=True, timeout=300,
+                                        env={**os.environ, "OMP_NUM_THREADS": "1"})
+    done = run("--warm", "--name", "warm")
+    assert done.returncode == 0, done.stderr
+    folder = tmp_path / f"{library.name}-warm"
+    first, second = (json.loads((folder / f"{s}-seed0.json").read_text()) for s in (25, 50))
+    fitted = [set(json.loads((folder / f"{s}-seed0" / "heldout.json").read_text())["train"]) for s in (25, 50)]
+    assert first["warm_from"] is None and first["steps_done"] == math.ceil(2 * len(fitted[0]) / 2)
+    assert second["warm_from"] == 25 and fitted[0] <= fitted[1] | set(second["validation"])  # nested
+    assert second["steps_done"] == math.ceil(1 * len(fitted[1] - fitted[0]) / 2) < math.ceil(2 * len(fitted[1]) / 2)
+    started = json.loads((folder / "50-seed0" / "config.json").read_text())["data"]["init_weights"]
+    assert "25-seed0" in started["checkpoint"]
+    assert run("--name", "warm").returncode != 0  # a scratch 50% row is refused in the warm folder
+
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    (scratch / "50-seed0.json").write_text(json.dumps({**second, "warm_from": None, "angular_deg": 20.0,
+                                                       "steps_done": 31, "train_s": 9.0}))
+    table = subprocess.run([sys.executable, str(BENCH.parent / "warm_vs_scratch.py"), "--warm", str(folder),
+                            "--scratch", str(scratch), "--shares", "50"], capture_output=True, text=True, timeout=60)
+    assert table.returncode == 0, table.stderr
+    assert f"| 50% | 0 | {second['angular_deg']:.2f} / 20.00 |" in table.stdout
+    assert f"{second['steps_done']} ({first['steps_done'] + second['steps_done']}) / 31" in table.stdout
+    assert f"| 50% | 1 | {second['angular_deg'] - 20.0:+.2f} |" in table.stdout
