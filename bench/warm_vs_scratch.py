@@ -52,6 +52,9 @@ def table(warm: dict, scratch: list[dict], shares: list[float]) -> list[str]:
             base = next((f[share, seed] for f in scratch if (share, seed) in f), None)
             if base is None:
                 continue
+            if base.get("library") != w.get("library"):
+                raise SystemExit(f"{share:g}% seed {seed}: the scratch row is of another library "
+                                 f"({base.get('library')}) than the warm one ({w.get('library')})")
             cells = []
             for key, _, digits in METRICS:
                 cells.append(f"{w[key]:.{digits}f} / {base[key]:.{digits}f}")

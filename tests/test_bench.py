@@ -167,3 +167,7 @@ def test_a_warm_learning_curve_starts_each_share_from_the_previous_ones_model(sy
     assert f"| 50% | 0 | {second['angular_deg']:.2f} / 20.00 |" in table.stdout
     assert f"{second['steps_done']} ({first['steps_done'] + second['steps_done']}) / 31" in table.stdout
     assert f"| 50% | 1 | {second['angular_deg'] - 20.0:+.2f} |" in table.stdout
+    (scratch / "50-seed0.json").write_text(json.dumps({**second, "library": {"n": 1}}))
+    other = subprocess.run([sys.executable, str(BENCH.parent / "warm_vs_scratch.py"), "--warm", str(folder),
+                            "--scratch", str(scratch), "--shares", "50"], capture_output=True, text=True, timeout=60)
+    assert other.returncode != 0 and "another library" in other.stderr  # never paired across libraries
