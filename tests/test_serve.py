@@ -39,6 +39,7 @@ from pipelines.formatting import fmt  # noqa: E402
 from pipelines.rounds import worklist_csv  # noqa: E402
 from pipelines.serve import create_app, served_file  # noqa: E402
 from pipelines.workspace import model_dir, round_dir, thumb_path  # noqa: E402
+from test_api import cli_json, plain  # noqa: E402
 from test_rounds import cli, clone, db_args, make_lab  # noqa: E402
 
 pytestmark = pytest.mark.slow  # the lab trains a model: `./run test -m "not slow"` leaves this module out
@@ -50,15 +51,6 @@ SHOTS = Path("/tmp/serve-shots")  # where the lead engineer looks at the screens
 EXTERNAL = re.compile(r"\bhttps?://[^\s\"'<>)]*", re.IGNORECASE)
 
 
-def cli_json(cat, *args):
-    r = cli(cat, *args)
-    assert r.exit_code == 0, r.output
-    return json.loads(r.output)
-
-
-def plain(value):
-    """`value` as JSON data, as the commands print it (tuples become lists)."""
-    return json.loads(json.dumps(value))
 
 
 @pytest.fixture(scope="module")
