@@ -60,3 +60,15 @@ def _when(stamp: Any) -> datetime | None:
         return datetime.strptime(str(stamp), "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=timezone.utc)
     except ValueError:
         return None
+
+
+def lease_live(lease: dict[str, Any]) -> bool:
+    """Whether a run holds the campaign now (`round status`'s lease: a holder whose lease, an ISO
+    time, has not expired); a holder with an unreadable expiry counts as live."""
+    if not lease.get("holder"):
+        return False
+    try:
+        expires = datetime.fromisoformat(lease["expires"])
+    except (TypeError, ValueError):
+        return True
+    return expires.replace(tzinfo=expires.tzinfo or timezone.utc) > datetime.now(timezone.utc)

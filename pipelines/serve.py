@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import hmac
 import json
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Optional
 
@@ -45,7 +44,7 @@ from catalog.names import check_campaign_name, check_code
 from pipelines.api import Lab, RoundRecord
 from pipelines.campaigns import UnknownCampaign
 from pipelines.formatting import fmt, json_safe, render_template
-from pipelines.progress import progress_line
+from pipelines.progress import lease_live, progress_line
 from pipelines.rounds import worklist_csv
 from pipelines.workspace import REPORT_HTML, REPORT_JSON, round_dir, thumb_path
 from umat_al import __version__
@@ -189,17 +188,6 @@ def verdict(stopped: dict[str, Any] | None, rule: str) -> str:
     if stopped:
         return f"stopped by its rule at round {stopped['round']} ({fmt(stopped['budget'])}%): {stopped['why']}"
     return f"stopping rule: {rule}" if rule else "no stopping rule"
-
-
-def lease_live(lease: dict[str, Any]) -> bool:
-    """Whether a run holds the campaign now: a holder whose lease has not expired."""
-    if not lease.get("holder"):
-        return False
-    try:
-        expires = datetime.fromisoformat(lease["expires"])
-    except (TypeError, ValueError):
-        return True
-    return expires.replace(tzinfo=expires.tzinfo or timezone.utc) > datetime.now(timezone.utc)
 
 
 def training_view(status: dict[str, Any]) -> dict[str, Any] | None:

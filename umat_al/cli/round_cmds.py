@@ -291,7 +291,7 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     Example: umat-al round status --campaign lab --json
     """
     from catalog.db import open_catalog
-    from pipelines.progress import progress_line
+    from pipelines.progress import lease_live, progress_line
     from pipelines.rounds import status
 
     with open_catalog(db, store) as cat:
@@ -307,26 +307,13 @@ def round_status(campaign: CampaignOption = None, db: DbOption = None, store: St
     _say(f"campaign {st['campaign']}: {where}; labelled {st['labeled']}/{st['pool']}; "
          f"requests {sel['requested']} open, {sel['measured']} measured, {sel['skipped']} skipped")
     if st["training_progress"]:
-        _say(progress_line(st["training_progress"], running=_lease_live(st["lease"])))
+        _say(progress_line(st["training_progress"], running=lease_live(st["lease"])))
     _say(_stopped(st["stopped"]) if st["stopped"] else f"stopping rule: {st['stop_rule']}")
     if st["lease"]["holder"]:
         _say(f"lease: {st['lease']['holder']} since {st['lease']['since']} "
              f"(expires {st['lease']['expires']})")
     if st["error"]:
         console.print(labelled("last error:", "red", st["error"]), soft_wrap=True)
-
-
-def _lease_live(lease: dict) -> bool:
-    """Whether a run holds the campaign now: a holder whose lease has not expired."""
-    from datetime import datetime, timezone
-
-    if not lease["holder"]:
-        return False
-    try:
-        expires = datetime.fromisoformat(lease["expires"])
-    except (TypeError, ValueError):
-        return True
-    return expires.replace(tzinfo=expires.tzinfo or timezone.utc) > datetime.now(timezone.utc)
 
 
 def _print_rounds(rounds: list[dict]) -> None:
